@@ -1,0 +1,418 @@
+"""The convex GRAB objects (thesis Sec. 3.5) and user meshes as composer props.
+
+Sizes follow the GRAB/ContactDB objects: an edge or diameter of 0.04 / 0.08 /
+0.12 m for small / medium / large, except the large pyramid (0.10 m). Each
+prop's body origin is its centre of mass, and the body holds the geometry and
+inertia. Mass comes from a density (default: PLA, the 3-D printing material
+of the ContactDB objects) or from a given mass.
+
+Shapes whose proportions the issue leaves open are documented and overridable:
+a cylinder is as tall as it is wide, and a pyramid is a square pyramid whose
+eight edges are all equal (height = edge / sqrt(2)).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+
+import numpy as np
+import trimesh
+from dm_control import composer, mjcf
+from dm_control.composer.observation import observable
+
+from grab_suite import physics_defaults
+
+__all__ = [
+    "PLA_DENSITY",
+    "PROP_SIZES",
+    "PROP_TYPES",
+    "Cube",
+    "Cylinder",
+    "MeshProp",
+    "NonConvexMeshError",
+    "Prop",
+    "Pyramid",
+    "Sphere",
+    "make_prop",
+]
+
+# Density of PLA, 1240 kg/m^3: NatureWorks Ingeo 3D850 technical data sheet.
+# The ContactDB objects used by GRAB are 3-D printed. Printed parts with
+# partial infill are lighter; pass `mass=` for a measured mass.
+PLA_DENSITY = 1240.0
+
+# Characteristic size in metres (edge for cubes and pyramid bases, diameter
+# for spheres and cylinders), from the GRAB/ContactDB object set.
+PROP_SIZES: Mapping[str, Mapping[str, float]] = {
+    "cube": {"small": 0.04, "medium": 0.08, "large": 0.12},
+    "cylinder": {"small": 0.04, "medium": 0.08, "large": 0.12},
+    "sphere": {"small": 0.04, "medium": 0.08, "large": 0.12},
+    "pyramid": {"small": 0.04, "medium": 0.08, "large": 0.10},
+}
+
+_BODY = "object"
+_GEOM = "geom"
+_RGBA = (0.55, 0.6, 0.7, 1.0)
+# Relative tolerance on volume(mesh) / volume(hull) for a mesh to count as convex.
+_CONVEXITY_TOLERANCE = 1e-6
+
+
+class NonConvexMeshError(ValueError):
+    """A mesh that MuJoCo would replace by its convex hull, refused instead."""
+
+
+def _resolve_size(shape: str, size: str | float) -> float:
+    if isinstance(size, str):
+        try:
+            return PROP_SIZES[shape][size]
+        except KeyError:
+            raise ValueError(
+                f"unknown {shape} size {size!r}; valid: {', '.join(PROP_SIZES[shape])} "
+                f"or a length in metres"
+            ) from None
+    size = float(size)
+    if not (np.isfinite(size) and size > 0):
+        raise ValueError(f"{shape} size must be a positive length in metres, got {size!r}")
+    return size
+
+
+def _check_mass(mass: float | None, density: float) -> None:
+    if mass is not None and not (np.isfinite(mass) and mass > 0):
+        raise ValueError(f"mass must be positive and finite, got {mass!r}")
+    if not (np.isfinite(density) and density > 0):
+        raise ValueError(f"density must be positive and finite, got {density!r}")
+
+
+class Prop(composer.Entity):
+    """Base class: one body holding the geometry, with pose observables."""
+
+    _mjcf_root: mjcf.RootElement
+    _body: mjcf.Element
+    _geom: mjcf.Element
+
+    def _make_body(self, name: str) -> mjcf.Element:
+        self._mjcf_root = mjcf.RootElement(model=name)
+        self._body = self._mjcf_root.worldbody.add("body", name=_BODY)
+        return self._body
+
+    def _finish(self, params: physics_defaults.PhysicsParameters) -> None:
+        self._geom.contype = physics_defaults.OBJECT_COLLISION_BIT
+        self._geom.conaffinity = (
+            physics_defaults.OBJECT_COLLISION_BIT | physics_defaults.HAND_COLLISION_BIT
+        )
+        physics_defaults.apply_contact([self._geom], params)
+
+    def _build_observables(self) -> PropObservables:
+        return PropObservables(self)
+
+    @property
+    def mjcf_model(self) -> mjcf.RootElement:
+        return self._mjcf_root
+
+    @property
+    def body(self) -> mjcf.Element:
+        """The body holding the geometry; its origin is the centre of mass."""
+        return self._body
+
+    @property
+    def geom(self) -> mjcf.Element:
+        """The collision geom."""
+        return self._geom
+
+    @property
+    def shape(self) -> str:
+        raise NotImplementedError
+
+
+class _Primitive(Prop):
+    """A prop with a single MuJoCo primitive geom and density- or mass-based inertia."""
+
+    _SHAPE: str
+
+    def _add_geom(self, geom_type: str, size: list[float], mass: float | None, density: float):
+        kwargs = {"mass": mass} if mass is not None else {"density": density}
+        self._geom = self._body.add(
+            "geom", name=_GEOM, type=geom_type, size=size, rgba=_RGBA, **kwargs
+        )
+
+    @property
+    def shape(self) -> str:
+        return self._SHAPE
+
+
+class Cube(_Primitive):
+    """A cube of edge ``size`` (name or metres)."""
+
+    _SHAPE = "cube"
+
+    def _build(
+        self,
+        size: str | float = "medium",
+        *,
+        mass: float | None = None,
+        density: float = PLA_DENSITY,
+        name: str | None = None,
+        params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
+    ) -> None:
+        edge = _resolve_size("cube", size)
+        _check_mass(mass, density)
+        self.edge = edge
+        self._make_body(name or (f"cube_{size}" if isinstance(size, str) else "cube"))
+        self._add_geom("box", [edge / 2] * 3, mass, density)
+        self._finish(params)
+
+
+class Sphere(_Primitive):
+    """A sphere of diameter ``size`` (name or metres)."""
+
+    _SHAPE = "sphere"
+
+    def _build(
+        self,
+        size: str | float = "medium",
+        *,
+        mass: float | None = None,
+        density: float = PLA_DENSITY,
+        name: str | None = None,
+        params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
+    ) -> None:
+        diameter = _resolve_size("sphere", size)
+        _check_mass(mass, density)
+        self.diameter = diameter
+        self._make_body(name or (f"sphere_{size}" if isinstance(size, str) else "sphere"))
+        self._add_geom("sphere", [diameter / 2], mass, density)
+        self._finish(params)
+
+
+class Cylinder(_Primitive):
+    """A cylinder of diameter ``size`` and ``height`` (defaults to the diameter), axis +z."""
+
+    _SHAPE = "cylinder"
+
+    def _build(
+        self,
+        size: str | float = "medium",
+        *,
+        height: float | None = None,
+        mass: float | None = None,
+        density: float = PLA_DENSITY,
+        name: str | None = None,
+        params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
+    ) -> None:
+        diameter = _resolve_size("cylinder", size)
+        height = diameter if height is None else _resolve_size("cylinder", height)
+        _check_mass(mass, density)
+        self.diameter, self.height = diameter, height
+        self._make_body(name or (f"cylinder_{size}" if isinstance(size, str) else "cylinder"))
+        self._add_geom("cylinder", [diameter / 2, height / 2], mass, density)
+        self._finish(params)
+
+
+class MeshProp(Prop):
+    """A convex mesh prop with trimesh-computed mass properties.
+
+    The mesh is translated so that its centre of mass is the body origin; its
+    orientation is kept. Use :meth:`from_file` to load a mesh file.
+    """
+
+    def _build(
+        self,
+        mesh: trimesh.Trimesh,
+        *,
+        mass: float | None = None,
+        density: float = PLA_DENSITY,
+        name: str = "mesh_prop",
+        source: str = "<mesh>",
+        shape: str = "mesh",
+        params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
+    ) -> None:
+        """Builds the prop.
+
+        Args:
+          mesh: A closed, convex triangle mesh, in metres.
+          mass: Total mass in kg; if None, ``density * volume``.
+          density: Density in kg/m^3, used when ``mass`` is None.
+          name: MJCF model name.
+          source: Where the mesh came from, for error messages.
+          shape: A label for the shape (e.g. ``"pyramid"``).
+          params: Contact parameters for the geom.
+        """
+        _check_mass(mass, density)
+        mesh = _validated_convex(mesh, source)
+        mesh = mesh.copy()
+        mesh.apply_translation(-mesh.center_mass)
+        volume = float(mesh.volume)
+        total_mass = float(mass) if mass is not None else density * volume
+        # trimesh's moment_inertia is for unit density; scale to the mass.
+        inertia = np.asarray(mesh.moment_inertia) * (total_mass / (mesh.density * volume))
+        self._trimesh = mesh
+        self._mass = total_mass
+        self._inertia = inertia
+        self._shape = shape
+        self._make_body(name)
+        self._mjcf_root.asset.add(
+            "mesh", name=name, vertex=mesh.vertices.ravel(), face=mesh.faces.ravel()
+        )
+        self._body.add(
+            "inertial",
+            pos=[0.0, 0.0, 0.0],
+            mass=total_mass,
+            fullinertia=[
+                inertia[0, 0], inertia[1, 1], inertia[2, 2],
+                inertia[0, 1], inertia[0, 2], inertia[1, 2],
+            ],
+        )
+        self._geom = self._body.add(
+            "geom", name=_GEOM, type="mesh", mesh=name, rgba=_RGBA, mass=0
+        )
+        self._finish(params)
+
+    @classmethod
+    def from_file(
+        cls, path: str | os.PathLike[str], *, scale: float = 1.0, **kwargs
+    ) -> MeshProp:
+        """Loads a mesh file (STL, OBJ, PLY, ... anything trimesh reads).
+
+        Args:
+          path: The mesh file.
+          scale: Multiplies the vertices (e.g. 0.001 for a file in mm).
+          **kwargs: Passed to the constructor (mass, density, name, params).
+
+        Raises:
+          FileNotFoundError: ``path`` does not exist.
+          ValueError: the file is not a readable triangle mesh.
+          NonConvexMeshError: the mesh is not convex.
+        """
+        path = os.fspath(path)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"mesh file not found: {path}")
+        try:
+            loaded = trimesh.load(path, force="mesh", process=True)
+        except Exception as e:  # trimesh raises many types for bad files.
+            raise ValueError(f"{path}: cannot read mesh: {type(e).__name__}: {e}") from e
+        if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+            raise ValueError(f"{path}: cannot read mesh: no triangles found")
+        if not (np.isfinite(scale) and scale > 0):
+            raise ValueError(f"scale must be positive and finite, got {scale!r}")
+        loaded.apply_scale(scale)
+        name = kwargs.pop("name", None) or _model_name(path)
+        return cls(loaded, name=name, source=path, **kwargs)
+
+    @property
+    def trimesh(self) -> trimesh.Trimesh:
+        """The mesh, centred on its centre of mass (read-only copy)."""
+        return self._trimesh.copy()
+
+    @property
+    def mass(self) -> float:
+        return self._mass
+
+    @property
+    def inertia(self) -> np.ndarray:
+        """(3, 3) inertia tensor about the centre of mass, in the body frame."""
+        return self._inertia.copy()
+
+    @property
+    def shape(self) -> str:
+        return self._shape
+
+
+def _model_name(path: str) -> str:
+    stem = os.path.splitext(os.path.basename(path))[0]
+    return "".join(c if c.isalnum() or c == "_" else "_" for c in stem) or "mesh_prop"
+
+
+def _validated_convex(mesh: trimesh.Trimesh, source: str) -> trimesh.Trimesh:
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise TypeError(f"{source}: expected a trimesh.Trimesh, got {type(mesh).__name__}")
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise ValueError(f"{source}: mesh has non-finite vertices")
+    if not mesh.is_watertight:
+        raise ValueError(
+            f"{source}: mesh is not closed (watertight), so its volume and inertia are "
+            f"undefined; repair it (e.g. trimesh.repair.fill_holes) first"
+        )
+    if mesh.volume <= 0:
+        raise ValueError(f"{source}: mesh has non-positive volume {mesh.volume!r} "
+                         f"(inverted faces?)")
+    hull_volume = mesh.convex_hull.volume
+    ratio = mesh.volume / hull_volume
+    if ratio < 1.0 - _CONVEXITY_TOLERANCE:
+        raise NonConvexMeshError(
+            f"{source}: mesh is not convex: its volume is {100 * ratio:.1f}% of its convex "
+            f"hull's ({mesh.volume:.3e} vs {hull_volume:.3e} m^3). MuJoCo collides with the "
+            f"convex hull, so contacts would be wrong (thesis Sec. 3.5). Decompose it into "
+            f"convex parts (a convex-decomposition option, e.g. CoACD/V-HACD, is planned "
+            f"for MeshProp) or pass its convex hull explicitly."
+        )
+    return mesh
+
+
+def pyramid_mesh(edge: float, height: float | None = None) -> trimesh.Trimesh:
+    """A square pyramid with base ``edge`` centred on the origin, apex on +z."""
+    height = edge / np.sqrt(2.0) if height is None else height
+    h = edge / 2
+    vertices = np.array(
+        [[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0], [0.0, 0.0, height]]
+    )
+    return trimesh.convex.convex_hull(vertices)
+
+
+class Pyramid(MeshProp):
+    """A square pyramid of base edge ``size``, built as a convex trimesh mesh."""
+
+    def _build(  # type: ignore[override]
+        self,
+        size: str | float = "medium",
+        *,
+        height: float | None = None,
+        mass: float | None = None,
+        density: float = PLA_DENSITY,
+        name: str | None = None,
+        params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
+    ) -> None:
+        edge = _resolve_size("pyramid", size)
+        if height is not None:
+            height = _resolve_size("pyramid", height)
+        self.edge = edge
+        super()._build(
+            pyramid_mesh(edge, height),
+            mass=mass,
+            density=density,
+            name=name or (f"pyramid_{size}" if isinstance(size, str) else "pyramid"),
+            source=f"pyramid(edge={edge})",
+            shape="pyramid",
+            params=params,
+        )
+
+
+PROP_TYPES: Mapping[str, type[Prop]] = {
+    "cube": Cube,
+    "cylinder": Cylinder,
+    "sphere": Sphere,
+    "pyramid": Pyramid,
+}
+
+
+def make_prop(object_name: str, **kwargs) -> Prop:
+    """Builds a GRAB object by name, e.g. ``make_prop('cube_medium')``."""
+    shape, _, size = object_name.partition("_")
+    if shape not in PROP_TYPES or size not in PROP_SIZES.get(shape, {}):
+        valid = [f"{s}_{z}" for s in PROP_SIZES for z in PROP_SIZES[s]]
+        raise ValueError(f"unknown object {object_name!r}; valid: {', '.join(valid)}")
+    return PROP_TYPES[shape](size, **kwargs)
+
+
+class PropObservables(composer.Observables):
+    """Pose of a prop's body in the world frame."""
+
+    _entity: Prop
+
+    @composer.observable
+    def position(self) -> observable.MJCFFeature:
+        return observable.MJCFFeature("xpos", self._entity.body)
+
+    @composer.observable
+    def orientation(self) -> observable.MJCFFeature:
+        return observable.MJCFFeature("xquat", self._entity.body)

@@ -1,0 +1,164 @@
+"""The named grab_suite tasks, loaded as in dm_control's suite.
+
+    from grab_suite import suite
+    env = suite.load('cube_medium', 'stabilize_exponential', task_kwargs={'random': 0})
+
+Domains are the 12 convex GRAB objects (``{cube,cylinder,sphere,pyramid}_
+{small,medium,large}``) plus ``all``, which draws the object per episode.
+Each domain has the four tasks of ``TASK_NAMES``. The ``_noslip`` variants
+drop the slip-prediction observables (which arrive with the observables
+issue; until then both variants observe the same values).
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from dm_control import composer
+from dm_control.utils import containers
+
+from grab_suite import physics_defaults
+from grab_suite.entities import PROP_SIZES, make_prop
+from grab_suite.tasks import DEFAULT_CONTROL_TIMESTEP, make_task
+
+__all__ = [
+    "ALL_TASKS",
+    "DOMAINS",
+    "EPISODE_TIME_LIMIT",
+    "TAGS",
+    "TASK_NAMES",
+    "load",
+    "tasks_by_tag",
+]
+
+# Episode length of the stand-in grasp (s): the median GRAB grasp segment is
+# of this order (thesis Sec. 4.2 reports durations of a few seconds); episodes
+# drawn from data (issue 3) end with their trajectory instead.
+EPISODE_TIME_LIMIT = 2.0
+
+OBJECT_DOMAINS: tuple[str, ...] = tuple(
+    f"{shape}_{size}" for shape in PROP_SIZES for size in PROP_SIZES[shape]
+)
+DOMAINS: tuple[str, ...] = (*OBJECT_DOMAINS, "all")
+
+# task name -> (reward, slip observables)
+_TASK_VARIANTS: Mapping[str, tuple[str, bool]] = {
+    "stabilize_constant": ("constant", True),
+    "stabilize_exponential": ("exponential", True),
+    "stabilize_constant_noslip": ("constant", False),
+    "stabilize_exponential_noslip": ("exponential", False),
+}
+TASK_NAMES: tuple[str, ...] = tuple(_TASK_VARIANTS)
+
+
+def _build(
+    domain: str,
+    reward: str,
+    slip: bool,
+    *,
+    random: Any = None,
+    control_timestep: float = DEFAULT_CONTROL_TIMESTEP,
+    physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
+    environment_kwargs: Mapping[str, Any] | None = None,
+) -> composer.Environment:
+    """The one place where a named task is wired (STYLE.md lesson 4)."""
+    del slip  # Slip observables arrive with the observables issue.
+    names = OBJECT_DOMAINS if domain == "all" else (domain,)
+    props = [make_prop(name, params=physics_params) for name in names]
+    task = make_task(
+        props if len(props) > 1 else props[0],
+        reward=reward,
+        control_timestep=control_timestep,
+        physics_params=physics_params,
+    )
+    kwargs = {"time_limit": EPISODE_TIME_LIMIT, "strip_singleton_obs_buffer_dim": True}
+    kwargs.update(environment_kwargs or {})
+    return composer.Environment(task, random_state=random, **kwargs)
+
+
+def _register() -> tuple[dict[str, containers.TaggedTasks], tuple[str, ...]]:
+    """One TaggedTasks container per domain, each task a one-line variant."""
+    suites: dict[str, containers.TaggedTasks] = {}
+    for domain in DOMAINS:
+        tasks = containers.TaggedTasks()
+        shape = "all" if domain == "all" else domain.split("_")[0]
+        for task_name, (reward, slip) in _TASK_VARIANTS.items():
+            tags = [shape, reward, "slip" if slip else "noslip"]
+            if domain == "all":
+                tags.append("thesis")
+            if slip:
+                tags.append("benchmarking")
+            tasks.add(*tags)(
+                _named(functools.partial(_build, domain, reward, slip), task_name)
+            )
+        suites[domain] = tasks
+    return suites, tuple(sorted({t for s in suites.values() for t in s.tags()}))
+
+
+def _named(fn: Callable[..., composer.Environment], name: str) -> Callable[..., Any]:
+    def task(**kwargs: Any) -> composer.Environment:
+        return fn(**kwargs)
+
+    task.__name__ = name
+    return task
+
+
+_SUITES, TAGS = _register()
+
+ALL_TASKS: tuple[tuple[str, str], ...] = tuple(
+    (domain, task) for domain in DOMAINS for task in _SUITES[domain]
+)
+
+_TASK_KWARGS = tuple(
+    p for p in inspect.signature(_build).parameters if p not in ("domain", "reward", "slip",
+                                                                 "environment_kwargs")
+)
+
+
+def tasks_by_tag(tag: str) -> tuple[tuple[str, str], ...]:
+    """(domain, task) pairs with ``tag``; ``ValueError`` for an unknown tag."""
+    if tag not in TAGS:
+        raise ValueError(f"unknown tag {tag!r}; valid: {', '.join(TAGS)}")
+    return tuple(
+        (domain, task) for domain in DOMAINS for task in _SUITES[domain].tagged(tag)
+    )
+
+
+def load(
+    domain_name: str,
+    task_name: str,
+    task_kwargs: Mapping[str, Any] | None = None,
+    environment_kwargs: Mapping[str, Any] | None = None,
+) -> composer.Environment:
+    """Returns the composer environment of a named task.
+
+    Args:
+      domain_name: One of ``DOMAINS``.
+      task_name: One of ``TASK_NAMES``.
+      task_kwargs: Task options: ``random`` (seed or RandomState, as in
+        dm_control's suite), ``control_timestep`` (s) and ``physics_params``
+        (a :class:`~grab_suite.physics_defaults.PhysicsParameters`).
+      environment_kwargs: Passed on to ``composer.Environment``.
+
+    Raises:
+      ValueError: unknown domain or task name (the message lists valid ones).
+      TypeError: unknown key in ``task_kwargs``.
+    """
+    if domain_name not in _SUITES:
+        raise ValueError(f"unknown domain {domain_name!r}; valid: {', '.join(DOMAINS)}")
+    if task_name not in _SUITES[domain_name]:
+        raise ValueError(
+            f"unknown task {task_name!r} for domain {domain_name!r}; valid: "
+            f"{', '.join(_SUITES[domain_name])}"
+        )
+    task_kwargs = dict(task_kwargs or {})
+    unknown = sorted(set(task_kwargs) - set(_TASK_KWARGS))
+    if unknown:
+        raise TypeError(
+            f"unknown task_kwargs {unknown} for {domain_name}/{task_name}; valid: "
+            f"{', '.join(_TASK_KWARGS)}"
+        )
+    return _SUITES[domain_name][task_name](environment_kwargs=environment_kwargs, **task_kwargs)
