@@ -69,7 +69,8 @@ class PhysicsParameters:
         split geoms so that flat/edge contacts get two points; MuJoCo's
         ``multiccd`` flag gives several contact points per convex pair
         without changing the geometry. ``tests/test_physics_defaults.py``
-        proves the choice with the thesis's own Fig. 3.7 test.
+        proves the choice with the thesis's own Fig. 3.7 test. (MuJoCo 4
+        has it on by default; the flag is always written explicitly.)
       gravity: Gravity vector in m/s^2 (standard gravity, ISO 80000-3).
       weld_solref: solref of the mocap-to-wrist weld. (0.005, 1): the same
         stiffness as the contacts (thesis Sec. 3.11), so the wrist follows the

@@ -1,0 +1,49 @@
+# grab_suite: set-up, main job and tests. `make run` and `make test` work on a
+# fresh machine: they install the system libraries for headless rendering,
+# create the venv, install torch's CPU build first (so that nothing pulls a
+# CUDA build), then the package.
+
+VENV ?= .venv
+PYTHON ?= python3
+PY := $(VENV)/bin/python
+# Offscreen rendering through EGL (Mesa); set MUJOCO_GL=osmesa to use OSMesa.
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
+SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 ffmpeg
+
+.PHONY: run test lint format bench system-deps clean
+
+$(VENV)/.installed: setup.cfg pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $@
+
+system-deps:
+	@if ! dpkg -s $(SYSTEM_PACKAGES) >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    apt-get update -qq && \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(SYSTEM_PACKAGES); \
+	  else \
+	    echo "warning: install $(SYSTEM_PACKAGES) for headless rendering (needs root)"; \
+	  fi; \
+	fi
+
+run: system-deps $(VENV)/.installed
+	$(VENV)/bin/grab-suite experiment
+
+test: system-deps $(VENV)/.installed
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/pytest
+
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check --fix .
+	$(VENV)/bin/ruff format .
+
+bench: $(VENV)/.installed
+	$(PY) benchmarks/step_throughput.py
+
+clean:
+	rm -rf $(VENV) build dist *.egg-info reports

@@ -1,0 +1,98 @@
+"""Throughput benchmarks, reported as ratios measured side by side.
+
+``step_throughput`` compares raw ``mj_step`` on a task's compiled model with
+``env.step`` of the same task at the same number of physics substeps. Both
+start from the same state and apply the same constant joint forces.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import mujoco
+import numpy as np
+
+from grab_suite import suite
+
+__all__ = ["StepThroughput", "step_throughput"]
+
+
+@dataclasses.dataclass(frozen=True)
+class StepThroughput:
+    """Physics steps per second of raw ``mj_step`` and of ``env.step``."""
+
+    domain: str
+    task: str
+    substeps: int
+    raw_physics_steps_per_s: float
+    env_physics_steps_per_s: float
+    env_steps_per_s: float
+    reset_ms: float
+
+    @property
+    def ratio(self) -> float:
+        """env.step throughput over raw mj_step throughput (1.0 = no overhead)."""
+        return self.env_physics_steps_per_s / self.raw_physics_steps_per_s
+
+
+def step_throughput(
+    domain: str = "cube_medium",
+    task: str = "stabilize_constant_noslip",
+    *,
+    n_steps: int = 500,
+    repeats: int = 3,
+    seed: int = 0,
+) -> StepThroughput:
+    """Measures raw physics and env.step throughput on one task's model.
+
+    Args:
+      domain, task: The named task to measure.
+      n_steps: Control steps per timed run.
+      repeats: Timed runs of each kind, interleaved; the best of each is kept.
+      seed: Task seed.
+    """
+    env = suite.load(
+        domain, task, task_kwargs={"random": seed},
+        environment_kwargs={"time_limit": float("inf")},
+    )
+    env.reset()
+    action = np.asarray(env.task.grasp.joint_torques, dtype=np.float64)
+    substeps = int(round(env.control_timestep() / env.physics.timestep()))
+    model, data = env.physics.model.ptr, env.physics.data.ptr
+    start = mujoco.MjData(model)
+    mujoco.mj_copyData(start, model, data)
+
+    raw_best, env_best, reset_best = np.inf, np.inf, np.inf
+    for _ in range(repeats):
+        # Raw: the same model and state, C-level stepping.
+        raw_data = mujoco.MjData(model)
+        mujoco.mj_copyData(raw_data, model, start)
+        raw_data.ctrl[:] = action
+        t0 = time.perf_counter()
+        for _ in range(n_steps):
+            mujoco.mj_step(model, raw_data, nstep=substeps)
+        raw_best = min(raw_best, time.perf_counter() - t0)
+
+        t0 = time.perf_counter()
+        timestep = env.reset()
+        reset_best = min(reset_best, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        steps = 0
+        while steps < n_steps:
+            timestep = env.step(action)
+            steps += 1
+            if timestep.last():  # grasp lost: time only the steps that ran
+                break
+        env_best = min(env_best, (time.perf_counter() - t0) * n_steps / steps)
+    physics_steps = n_steps * substeps
+    return StepThroughput(
+        domain=domain,
+        task=task,
+        substeps=substeps,
+        raw_physics_steps_per_s=physics_steps / raw_best,
+        env_physics_steps_per_s=physics_steps / env_best,
+        env_steps_per_s=n_steps / env_best,
+        reset_ms=1e3 * reset_best,
+    )
+

@@ -1,0 +1,6 @@
+"""Shared test set-up: headless rendering and small helpers."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])

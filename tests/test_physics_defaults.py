@@ -1,0 +1,103 @@
+"""Physics defaults: values and sources, validation, and the multiccd choice."""
+
+import dataclasses
+
+import mujoco
+import numpy as np
+import pytest
+from dm_control import mjcf
+
+from grab_suite import physics_defaults
+from grab_suite.entities import Cylinder, GraspArena
+from grab_suite.physics_defaults import DEFAULT, PhysicsParameters
+
+
+def test_thesis_values():
+    # Thesis Sec. 3.11.
+    assert DEFAULT.timestep == 0.001
+    assert DEFAULT.condim == 6
+    assert DEFAULT.solimp[:3] == (0.9, 0.95, 0.001) and DEFAULT.solimp[4] == 2
+    assert DEFAULT.solref == (0.005, 1.0)
+    # Thesis Sec. 3.4.3: torsional friction in the order of 1e-1.
+    assert 0.05 <= DEFAULT.friction[1] <= 0.5
+
+
+def test_options_written_to_model():
+    arena = GraspArena(params=dataclasses.replace(DEFAULT, timestep=0.002, impratio=5.0))
+    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    assert physics.model.opt.timestep == 0.002
+    assert physics.model.opt.impratio == 5.0
+    assert physics.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+    # MuJoCo 4 turns multiccd on by default (a disable bit); older versions
+    # need the enable flag. We always write the flag, so either way it is on.
+    disabled = getattr(mujoco.mjtDisableBit, "mjDSBL_MULTICCD", None)
+    if disabled is not None:
+        assert not physics.model.opt.disableflags & disabled
+    else:
+        assert physics.model.opt.enableflags & mujoco.mjtEnableBit.mjENBL_MULTICCD
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("timestep", 0.0),
+        ("condim", 5),
+        ("solimp", (0.9, 0.95, 0.001, 0.5)),
+        ("solimp", (0.99, 0.95, 0.001, 0.5, 2)),
+        ("solref", (0.005, float("nan"))),
+        ("friction", (0.0, 0.1, 0.0)),
+        ("cone", "round"),
+    ],
+)
+def test_invalid_values_rejected(field, value):
+    with pytest.raises(ValueError, match=field):
+        PhysicsParameters(**{field: value})
+
+
+def _cylinder_between_boxes(params, *, torque=0.02, seconds=3.0):
+    """Thesis Fig. 3.7: a cylinder held by friction between two boxes.
+
+    The cylinder's axis is horizontal (x); the boxes press on its sides along
+    y with 20 N. After 0.5 s a torque about y (the axis through both contact
+    points) is applied. Returns the cylinder's rotation (deg) and drop (m).
+    """
+    arena = GraspArena(params=params)
+    world = arena.mjcf_model.worldbody
+    bits = dict(contype=physics_defaults.OBJECT_COLLISION_BIT,
+                conaffinity=physics_defaults.OBJECT_COLLISION_BIT)
+    fixed = world.add("body", name="fixed_box", pos=[0, -0.06, 0])
+    g1 = fixed.add("geom", type="box", size=[0.1, 0.02, 0.1], **bits)
+    pusher = world.add("body", name="pusher", pos=[0, 0.06, 0])
+    pusher.add("joint", name="push", type="slide", axis=[0, 1, 0], damping=5)
+    g2 = pusher.add("geom", type="box", size=[0.1, 0.02, 0.1], mass=1, **bits)
+    physics_defaults.apply_contact([g1, g2], params)
+    cylinder = Cylinder(0.08, height=0.1, mass=0.3, params=params)
+    arena.add_free_entity(cylinder)
+    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    cylinder.set_pose(physics, position=[0, 0, 0], quaternion=[np.sqrt(0.5), 0, np.sqrt(0.5), 0])
+    physics.forward()
+    q0 = physics.bind(cylinder.body).xquat.copy()
+    pusher_id = physics.bind(pusher).element_id
+    body_id = physics.bind(cylinder.body).element_id
+    for i in range(int(seconds / params.timestep)):
+        physics.data.xfrc_applied[pusher_id] = [0, -20, 0, 0, 0, 0]
+        if i * params.timestep > 0.5:
+            physics.data.xfrc_applied[body_id] = [0, 0, 0, 0, torque, 0]
+        physics.step()
+    q = physics.bind(cylinder.body).xquat
+    angle = 2 * np.degrees(np.arccos(min(1.0, abs(np.dot(q, q0)))))
+    return angle, -physics.bind(cylinder.body).xpos[2]
+
+
+def test_multiccd_stops_free_rotation_of_cylinder_between_boxes():
+    # Torsional friction off, so that only the contact geometry resists the
+    # torque about the contact normal (thesis Fig. 3.7).
+    no_torsion = dataclasses.replace(DEFAULT, friction=(1.0, 0.0, 1e-4))
+    single_angle, _ = _cylinder_between_boxes(dataclasses.replace(no_torsion, multiccd=False))
+    multi_angle, multi_drop = _cylinder_between_boxes(no_torsion)
+    assert single_angle > 10.0  # one contact point per box: free rotation
+    assert multi_angle < 1.0  # line contacts resolved into two points per box
+    assert multi_drop < 0.005
+    # The shipped defaults hold it too.
+    default_angle, default_drop = _cylinder_between_boxes(DEFAULT)
+    assert default_angle < 1.0 and default_drop < 0.005
