@@ -53,12 +53,14 @@ def step_throughput(
       seed: Task seed.
     """
     env = suite.load(
-        domain, task, task_kwargs={"random": seed},
+        domain,
+        task,
+        task_kwargs={"random": seed},
         environment_kwargs={"time_limit": float("inf")},
     )
     env.reset()
     action = np.asarray(env.task.grasp.joint_torques, dtype=np.float64)
-    substeps = int(round(env.control_timestep() / env.physics.timestep()))
+    substeps = round(env.control_timestep() / env.physics.timestep())
     model, data = env.physics.model.ptr, env.physics.data.ptr
     start = mujoco.MjData(model)
     mujoco.mj_copyData(start, model, data)
@@ -95,4 +97,3 @@ def step_throughput(
         env_steps_per_s=n_steps / env_best,
         reset_ms=1e3 * reset_best,
     )
-

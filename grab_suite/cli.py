@@ -35,8 +35,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     r = step_throughput(args.domain, args.task, n_steps=args.steps, repeats=args.repeats)
     print(f"model: {r.domain}/{r.task}, {r.substeps} substeps per env step")
     print(f"raw mj_step:  {r.raw_physics_steps_per_s:10.0f} physics steps/s")
-    print(f"env.step:     {r.env_physics_steps_per_s:10.0f} physics steps/s "
-          f"({r.env_steps_per_s:.0f} env steps/s)")
+    print(
+        f"env.step:     {r.env_physics_steps_per_s:10.0f} physics steps/s "
+        f"({r.env_steps_per_s:.0f} env steps/s)"
+    )
     print(f"ratio env/raw: {r.ratio:.3f}")
     print(f"reset: {r.reset_ms:.1f} ms")
     return 0
@@ -66,8 +68,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3)
     p.set_defaults(fn=_cmd_bench)
 
-    p = sub.add_parser("experiment", help="the main job on the embedded data; prints the "
-                                          "report folder")
+    p = sub.add_parser(
+        "experiment", help="the main job on the embedded data; prints the report folder"
+    )
     p.add_argument("--out", default="reports/experiment")
     p.add_argument("--episodes", type=int, default=3, help="episodes per object")
     p.add_argument("--seed", type=int, default=0)
@@ -77,8 +80,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
     try:
         return args.fn(args)
     except (ValueError, TypeError, FileNotFoundError) as e:

@@ -35,7 +35,7 @@ class EpisodeRecord:
     stable_duration_s: float
     relative_duration: float
     held_to_end: bool
-    mean_grip_force_N: float  # noqa: N815 (unit suffix)
+    mean_grip_force_N: float
 
 
 def write_json_atomic(path: str | os.PathLike[str], data: Any) -> None:
@@ -63,8 +63,12 @@ def run_constant_force_baseline(
 ) -> list[EpisodeRecord]:
     """Holds each episode's initial joint forces and records how long the grasp holds."""
     records = []
-    bar = tqdm(total=len(domains) * episodes_per_domain, desc="constant-force baseline",
-               disable=not progress, unit="ep")
+    bar = tqdm(
+        total=len(domains) * episodes_per_domain,
+        desc="constant-force baseline",
+        disable=not progress,
+        unit="ep",
+    )
     for domain in domains:
         env = suite.load(domain, "stabilize_constant_noslip", task_kwargs={"random": seed})
         limit = suite.EPISODE_TIME_LIMIT
@@ -77,14 +81,16 @@ def run_constant_force_baseline(
                 forces.append(float(timestep.observation["hand_object_force"][0]))
             held = bool(timestep.discount > 0)
             duration = min(float(env.physics.data.time), limit)
-            records.append(EpisodeRecord(
-                domain=domain,
-                seed=seed * 1000 + episode,
-                stable_duration_s=duration,
-                relative_duration=duration / limit,
-                held_to_end=held,
-                mean_grip_force_N=float(np.mean(forces)) if forces else 0.0,
-            ))
+            records.append(
+                EpisodeRecord(
+                    domain=domain,
+                    seed=seed * 1000 + episode,
+                    stable_duration_s=duration,
+                    relative_duration=duration / limit,
+                    held_to_end=held,
+                    mean_grip_force_N=float(np.mean(forces)) if forces else 0.0,
+                )
+            )
             bar.update()
         env.close()
     bar.close()

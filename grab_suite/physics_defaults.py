@@ -114,7 +114,6 @@ class PhysicsParameters:
         _check_shape("gravity", self.gravity, 3)
 
 
-
 def _check_shape(name: str, value: Sequence[float], n: int) -> None:
     arr = np.asarray(value, dtype=float)
     if arr.shape != (n,):

@@ -91,9 +91,7 @@ def _register() -> tuple[dict[str, containers.TaggedTasks], tuple[str, ...]]:
                 tags.append("thesis")
             if slip:
                 tags.append("benchmarking")
-            tasks.add(*tags)(
-                _named(functools.partial(_build, domain, reward, slip), task_name)
-            )
+            tasks.add(*tags)(_named(functools.partial(_build, domain, reward, slip), task_name))
         suites[domain] = tasks
     return suites, tuple(sorted({t for s in suites.values() for t in s.tags()}))
 
@@ -113,8 +111,9 @@ ALL_TASKS: tuple[tuple[str, str], ...] = tuple(
 )
 
 _TASK_KWARGS = tuple(
-    p for p in inspect.signature(_build).parameters if p not in ("domain", "reward", "slip",
-                                                                 "environment_kwargs")
+    p
+    for p in inspect.signature(_build).parameters
+    if p not in ("domain", "reward", "slip", "environment_kwargs")
 )
 
 
@@ -122,9 +121,7 @@ def tasks_by_tag(tag: str) -> tuple[tuple[str, str], ...]:
     """(domain, task) pairs with ``tag``; ``ValueError`` for an unknown tag."""
     if tag not in TAGS:
         raise ValueError(f"unknown tag {tag!r}; valid: {', '.join(TAGS)}")
-    return tuple(
-        (domain, task) for domain in DOMAINS for task in _SUITES[domain].tagged(tag)
-    )
+    return tuple((domain, task) for domain in DOMAINS for task in _SUITES[domain].tagged(tag))
 
 
 def load(

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from grab_suite import physics_defaults
-from grab_suite.entities import CapsuleHand, GraspArena, HandSkeleton, Prop
 from grab_suite.tasks.grasp_stability import (
     DEFAULT_CONTROL_TIMESTEP,
     REWARDS,
@@ -18,6 +16,9 @@ from grab_suite.tasks.grasp_stability import (
     hand_object_normal_force,
 )
 from grab_suite.tasks.stand_in_grasp import StandInGrasp, close_fingers
+
+from grab_suite import physics_defaults
+from grab_suite.entities import CapsuleHand, GraspArena, HandSkeleton, Prop
 
 __all__ = [
     "DEFAULT_CONTROL_TIMESTEP",

@@ -27,10 +27,10 @@ import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 from dm_env import specs
+from grab_suite.tasks.stand_in_grasp import StandInGrasp, close_fingers
 
 from grab_suite import physics_defaults
 from grab_suite.entities import CapsuleHand, GraspArena, Prop
-from grab_suite.tasks.stand_in_grasp import StandInGrasp, close_fingers
 
 __all__ = [
     "DEFAULT_CONTROL_TIMESTEP",
@@ -82,8 +82,7 @@ class GraspLoss:
 
     def is_lost(self, displacement: float, rotation_rad: float) -> bool:
         return bool(
-            displacement > self.max_displacement
-            or rotation_rad > np.radians(self.max_rotation_deg)
+            displacement > self.max_displacement or rotation_rad > np.radians(self.max_rotation_deg)
         )
 
 
@@ -165,17 +164,25 @@ class GraspStability(composer.Task):
         arena.add_free_entity(hand)
         arena.add_free_entity(self._prop)
         self._wrist_target = arena.mjcf_model.worldbody.add(
-            "body", name="wrist_target", mocap=True, pos=self._wrist_position,
-            quat=STAND_IN_WRIST_QUAT
+            "body",
+            name="wrist_target",
+            mocap=True,
+            pos=self._wrist_position,
+            quat=STAND_IN_WRIST_QUAT,
         )
         self._wrist_target.add("site", name="wrist_target", size=[0.003], rgba=[1, 1, 0, 0.5])
         arena.mjcf_model.equality.add(
-            "weld", name="wrist_weld", body1=self._wrist_target, body2=hand.root_body,
-            relpose=[0, 0, 0, 1, 0, 0, 0], solref=physics_params.weld_solref,
+            "weld",
+            name="wrist_weld",
+            body1=self._wrist_target,
+            body2=hand.root_body,
+            relpose=[0, 0, 0, 1, 0, 0, 0],
+            solref=physics_params.weld_solref,
         )
         physics_defaults.configure(arena.mjcf_model, physics_params)
-        self.set_timesteps(control_timestep=control_timestep,
-                           physics_timestep=physics_params.timestep)
+        self.set_timesteps(
+            control_timestep=control_timestep, physics_timestep=physics_params.timestep
+        )
 
         self._grasps: dict[int, StandInGrasp] = {}
         self._initial_rel_pos = np.zeros(3)
@@ -244,13 +251,14 @@ class GraspStability(composer.Task):
 
     def after_compile(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         self._hand_geom_ids = np.array(
-            [physics.bind(g).element_id for g in (self._hand.palm_geom,
-                                                   *self._hand.segment_geoms)]
+            [physics.bind(g).element_id for g in (self._hand.palm_geom, *self._hand.segment_geoms)]
         )
         self._object_geom_id = int(physics.bind(self._prop.geom).element_id)
         if id(self._prop) not in self._grasps:
             self._grasps[id(self._prop)] = close_fingers(
-                physics, self._hand, self._prop,
+                physics,
+                self._hand,
+                self._prop,
                 object_quat=_STAND_IN_OBJECT_QUATS.get(self._prop.shape),
             )
 

@@ -47,8 +47,10 @@ def test_rest_pose_puts_capsules_on_keypoints(hand, physics):
     for geom, (_, s, e) in zip(hand.segment_geoms, SEGMENTS):
         g = physics.bind(geom)
         axis = g.xmat.reshape(3, 3)[:, 2]
-        ends = sorted([g.xpos - axis * g.size[1], g.xpos + axis * g.size[1]],
-                      key=lambda p: np.linalg.norm(p - kp[s]))
+        ends = sorted(
+            [g.xpos - axis * g.size[1], g.xpos + axis * g.size[1]],
+            key=lambda p: np.linalg.norm(p - kp[s]),
+        )
         np.testing.assert_allclose(ends[0], kp[s], atol=1e-9)
         np.testing.assert_allclose(ends[1], kp[e], atol=1e-9)
 

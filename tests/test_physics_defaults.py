@@ -63,8 +63,10 @@ def _cylinder_between_boxes(params, *, torque=0.02, seconds=3.0):
     """
     arena = GraspArena(params=params)
     world = arena.mjcf_model.worldbody
-    bits = dict(contype=physics_defaults.OBJECT_COLLISION_BIT,
-                conaffinity=physics_defaults.OBJECT_COLLISION_BIT)
+    bits = dict(
+        contype=physics_defaults.OBJECT_COLLISION_BIT,
+        conaffinity=physics_defaults.OBJECT_COLLISION_BIT,
+    )
     fixed = world.add("body", name="fixed_box", pos=[0, -0.06, 0])
     g1 = fixed.add("geom", type="box", size=[0.1, 0.02, 0.1], **bits)
     pusher = world.add("body", name="pusher", pos=[0, 0.06, 0])

@@ -64,8 +64,7 @@ def test_pyramid_matches_trimesh(size):
     prop = Pyramid(size)
     edge = PROP_SIZES["pyramid"][size]
     mesh = trimesh.convex.convex_hull(
-        np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0], [0, 0, np.sqrt(2)]])
-        * edge / 2
+        np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0], [0, 0, np.sqrt(2)]]) * edge / 2
     )
     mesh.density = PLA_DENSITY
     mass, inertia = _principal(_compile(prop), prop)
@@ -125,8 +124,9 @@ def test_mesh_prop_from_file(tmp_path):
     mass, inertia = _principal(_compile(prop), prop)
     assert mass == pytest.approx(0.1)
     a, b, c = 0.06, 0.04, 0.02
-    expected = np.sort([0.1 * (b**2 + c**2) / 12, 0.1 * (a**2 + c**2) / 12,
-                        0.1 * (a**2 + b**2) / 12])
+    expected = np.sort(
+        [0.1 * (b**2 + c**2) / 12, 0.1 * (a**2 + c**2) / 12, 0.1 * (a**2 + b**2) / 12]
+    )
     np.testing.assert_allclose(inertia, expected, rtol=1e-6)
     assert prop.mjcf_model.model == "brick"
 
@@ -144,8 +144,11 @@ def test_non_convex_mesh_refused(tmp_path):
     b.apply_translation([0.06, 0, 0])
     path = tmp_path / "dumbbell.stl"
     trimesh.util.concatenate([a, b]).export(path)
-    with pytest.raises(NonConvexMeshError, match=r"dumbbell.stl.*not convex.*\d+\.\d% of its "
-                       r"convex hull.*[Dd]ecompos"):
+    with pytest.raises(
+        NonConvexMeshError,
+        match=r"dumbbell.stl.*not convex.*\d+\.\d% of its "
+        r"convex hull.*[Dd]ecompos",
+    ):
         MeshProp.from_file(path)
 
 

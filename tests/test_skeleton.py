@@ -24,8 +24,10 @@ def test_default_skeleton_shapes(skeleton):
 
 
 def test_segment_lengths_are_keypoint_distances(skeleton):
-    for (name, s, e), length in zip(SEGMENTS, skeleton.segment_lengths):
-        assert length == pytest.approx(np.linalg.norm(skeleton.keypoints[e] - skeleton.keypoints[s]))
+    for (_, s, e), length in zip(SEGMENTS, skeleton.segment_lengths):
+        assert length == pytest.approx(
+            np.linalg.norm(skeleton.keypoints[e] - skeleton.keypoints[s])
+        )
     assert SEGMENTS[0] == ("thumb_metacarpal", 0, 1)
     assert SEGMENTS[-1] == ("pinky_distal", 19, 20)
 

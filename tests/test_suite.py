@@ -5,17 +5,19 @@ import unittest
 import numpy as np
 import pytest
 from dm_env import test_utils
+from grab_suite.tasks import hand_object_normal_force
 
 from grab_suite import suite
-from grab_suite.tasks import hand_object_normal_force
 
 
 def test_registry_contents():
     assert len(suite.DOMAINS) == 13 and "all" in suite.DOMAINS
     assert len(suite.ALL_TASKS) == 13 * 4
     assert set(suite.TASK_NAMES) == {
-        "stabilize_constant", "stabilize_exponential",
-        "stabilize_constant_noslip", "stabilize_exponential_noslip",
+        "stabilize_constant",
+        "stabilize_exponential",
+        "stabilize_constant_noslip",
+        "stabilize_exponential_noslip",
     }
     assert set(suite.tasks_by_tag("thesis")) == {("all", t) for t in suite.TASK_NAMES}
     assert ("cube_small", "stabilize_constant") in suite.tasks_by_tag("cube")
@@ -76,16 +78,19 @@ def test_same_seed_same_episodes_different_seed_different():
     for (na, oa), (nb, ob) in zip(a, b):
         assert na == nb
         np.testing.assert_array_equal(oa, ob)
-    assert any(na != nc or oa.shape != oc.shape or not np.array_equal(oa, oc)
-               for (na, oa), (nc, oc) in zip(a, c))
+    assert any(
+        na != nc or oa.shape != oc.shape or not np.array_equal(oa, oc)
+        for (na, oa), (nc, oc) in zip(a, c)
+    )
 
 
 def test_exponential_reward_recomputed_from_physics():
     env = suite.load("sphere_medium", "stabilize_exponential", task_kwargs={"random": 0})
     env.reset()
     task = env.task
-    hand_ids = np.array([env.physics.bind(g).element_id
-                         for g in (task.hand.palm_geom, *task.hand.segment_geoms)])
+    hand_ids = np.array(
+        [env.physics.bind(g).element_id for g in (task.hand.palm_geom, *task.hand.segment_geoms)]
+    )
     obj_id = env.physics.bind(task.prop.geom).element_id
     for _ in range(10):
         timestep = env.step(task.grasp.joint_torques)

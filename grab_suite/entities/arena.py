@@ -60,33 +60,67 @@ class GraspArena(composer.Arena):
         self._mjcf_root.visual.headlight.diffuse = (0.6, 0.6, 0.6)
         self._mjcf_root.visual.map.znear = 0.01
         self._mjcf_root.asset.add(
-            "texture", name="skybox", type="skybox", builtin="gradient",
-            rgb1=(0.45, 0.55, 0.65), rgb2=(0.1, 0.12, 0.15), width=64, height=64,
+            "texture",
+            name="skybox",
+            type="skybox",
+            builtin="gradient",
+            rgb1=(0.45, 0.55, 0.65),
+            rgb2=(0.1, 0.12, 0.15),
+            width=64,
+            height=64,
         )
         worldbody = self._mjcf_root.worldbody
-        worldbody.add("light", name="key", pos=centre + (0.4, -0.4, 0.8), dir=(-0.4, 0.4, -0.8),
-                      diffuse=(0.7, 0.7, 0.7), directional=False)
-        worldbody.add("light", name="fill", pos=centre + (-0.4, 0.4, 0.6), dir=(0.4, -0.4, -0.6),
-                      diffuse=(0.3, 0.3, 0.3))
+        worldbody.add(
+            "light",
+            name="key",
+            pos=centre + (0.4, -0.4, 0.8),
+            dir=(-0.4, 0.4, -0.8),
+            diffuse=(0.7, 0.7, 0.7),
+            directional=False,
+        )
+        worldbody.add(
+            "light",
+            name="fill",
+            pos=centre + (-0.4, 0.4, 0.6),
+            dir=(0.4, -0.4, -0.6),
+            diffuse=(0.3, 0.3, 0.3),
+        )
         target = centre + _GRASP_OFFSET
         self._front_camera = worldbody.add(
-            "camera", name="front", pos=centre + (0.55, 0.0, 0.12),
-            xyaxes=_look_at(centre + (0.55, 0.0, 0.12), target), fovy=40,
+            "camera",
+            name="front",
+            pos=centre + (0.55, 0.0, 0.12),
+            xyaxes=_look_at(centre + (0.55, 0.0, 0.12), target),
+            fovy=40,
         )
         self._close_camera = worldbody.add(
-            "camera", name="close", pos=centre + (0.25, -0.2, 0.05),
-            xyaxes=_look_at(centre + (0.25, -0.2, 0.05), target), fovy=40,
+            "camera",
+            name="close",
+            pos=centre + (0.25, -0.2, 0.05),
+            xyaxes=_look_at(centre + (0.25, -0.2, 0.05), target),
+            fovy=40,
         )
         self._floor = None
         if floor:
             self._mjcf_root.asset.add(
-                "texture", name="grid", type="2d", builtin="checker", width=256, height=256,
-                rgb1=(0.3, 0.32, 0.35), rgb2=(0.22, 0.24, 0.26),
+                "texture",
+                name="grid",
+                type="2d",
+                builtin="checker",
+                width=256,
+                height=256,
+                rgb1=(0.3, 0.32, 0.35),
+                rgb2=(0.22, 0.24, 0.26),
             )
-            self._mjcf_root.asset.add("material", name="grid", texture="grid",
-                                      texrepeat=(8, 8), reflectance=0.1)
+            self._mjcf_root.asset.add(
+                "material", name="grid", texture="grid", texrepeat=(8, 8), reflectance=0.1
+            )
             self._floor = worldbody.add(
-                "geom", name="floor", type="plane", size=(1, 1, 0.05), material="grid",
+                "geom",
+                name="floor",
+                type="plane",
+                size=(1, 1, 0.05),
+                material="grid",
                 contype=physics_defaults.OBJECT_COLLISION_BIT,
                 conaffinity=physics_defaults.OBJECT_COLLISION_BIT
                 | physics_defaults.HAND_COLLISION_BIT,

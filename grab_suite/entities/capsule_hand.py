@@ -226,7 +226,11 @@ class CapsuleHand(composer.Entity):
         self._root_body = root.worldbody.add("body", name=_ROOT_BODY)
         self._root_body.add("site", name="wrist", size=[0.004], rgba=[0.6, 0.2, 0.8, 1])
         self._palm_geom = self._root_body.add(
-            "geom", name=_PALM_GEOM, type="box", rgba=[0.85, 0.7, 0.6, 1], **collision,
+            "geom",
+            name=_PALM_GEOM,
+            type="box",
+            rgba=[0.85, 0.7, 0.6, 1],
+            **collision,
             **_palm_box(skeleton),
         )
 
@@ -240,35 +244,59 @@ class CapsuleHand(composer.Entity):
             # Metacarpal: rigid with the palm, from the wrist to the MCP/CMC.
             segment_geoms.append(
                 self._root_body.add(
-                    "geom", name=f"{finger}_metacarpal", type="capsule",
-                    fromto=np.concatenate([points[0], points[1]]), size=[radii[0]],
-                    rgba=rgba, **collision,
+                    "geom",
+                    name=f"{finger}_metacarpal",
+                    type="capsule",
+                    fromto=np.concatenate([points[0], points[1]]),
+                    size=[radii[0]],
+                    rgba=rgba,
+                    **collision,
                 )
             )
             parent, parent_pos = self._root_body, points[0]
             specs = iter(self._joint_specs[finger])
             for s in range(1, 4):
-                body = parent.add("body", name=f"{finger}_{SEGMENT_NAMES[s]}",
-                                  pos=points[s] - parent_pos)
+                body = parent.add(
+                    "body", name=f"{finger}_{SEGMENT_NAMES[s]}", pos=points[s] - parent_pos
+                )
                 for _ in range(2 if s == 1 else 1):
                     spec = next(specs)
-                    joint = body.add("joint", name=spec.name, type="hinge", axis=spec.axis,
-                                     range=spec.range)
+                    joint = body.add(
+                        "joint", name=spec.name, type="hinge", axis=spec.axis, range=spec.range
+                    )
                     joints.append(joint)
                     actuators.append(
-                        root.actuator.add("motor", name=spec.name, joint=joint,
-                                          ctrlrange=[-spec.force_limit, spec.force_limit],
-                                          ctrllimited=True)
+                        root.actuator.add(
+                            "motor",
+                            name=spec.name,
+                            joint=joint,
+                            ctrlrange=[-spec.force_limit, spec.force_limit],
+                            ctrllimited=True,
+                        )
                     )
                 seg = points[s + 1] - points[s]
-                geom = body.add("geom", name=f"{finger}_{SEGMENT_NAMES[s]}", type="capsule",
-                                fromto=np.concatenate([np.zeros(3), seg]), size=[radii[s]],
-                                rgba=rgba, **collision)
+                geom = body.add(
+                    "geom",
+                    name=f"{finger}_{SEGMENT_NAMES[s]}",
+                    type="capsule",
+                    fromto=np.concatenate([np.zeros(3), seg]),
+                    size=[radii[s]],
+                    rgba=rgba,
+                    **collision,
+                )
                 segment_geoms.append(geom)
                 contact_geoms.append(geom)
-                sites.append(body.add("site", name=f"{finger}_{SEGMENT_NAMES[s]}",
-                                      type="capsule", fromto=np.concatenate([np.zeros(3), seg]),
-                                      size=[radii[s] * 1.05], rgba=[0, 0, 0, 0], group=4))
+                sites.append(
+                    body.add(
+                        "site",
+                        name=f"{finger}_{SEGMENT_NAMES[s]}",
+                        type="capsule",
+                        fromto=np.concatenate([np.zeros(3), seg]),
+                        size=[radii[s] * 1.05],
+                        rgba=[0, 0, 0, 0],
+                        group=4,
+                    )
+                )
                 # Adjacent segments overlap at the joint by construction.
                 root.contact.add("exclude", body1=parent, body2=body)
                 parent, parent_pos = body, points[s]

@@ -259,19 +259,19 @@ class MeshProp(Prop):
             pos=[0.0, 0.0, 0.0],
             mass=total_mass,
             fullinertia=[
-                inertia[0, 0], inertia[1, 1], inertia[2, 2],
-                inertia[0, 1], inertia[0, 2], inertia[1, 2],
+                inertia[0, 0],
+                inertia[1, 1],
+                inertia[2, 2],
+                inertia[0, 1],
+                inertia[0, 2],
+                inertia[1, 2],
             ],
         )
-        self._geom = self._body.add(
-            "geom", name=_GEOM, type="mesh", mesh=name, rgba=_RGBA, mass=0
-        )
+        self._geom = self._body.add("geom", name=_GEOM, type="mesh", mesh=name, rgba=_RGBA, mass=0)
         self._finish(params)
 
     @classmethod
-    def from_file(
-        cls, path: str | os.PathLike[str], *, scale: float = 1.0, **kwargs
-    ) -> MeshProp:
+    def from_file(cls, path: str | os.PathLike[str], *, scale: float = 1.0, **kwargs) -> MeshProp:
         """Loads a mesh file (STL, OBJ, PLY, ... anything trimesh reads).
 
         Args:
@@ -334,8 +334,9 @@ def _validated_convex(mesh: trimesh.Trimesh, source: str) -> trimesh.Trimesh:
             f"undefined; repair it (e.g. trimesh.repair.fill_holes) first"
         )
     if mesh.volume <= 0:
-        raise ValueError(f"{source}: mesh has non-positive volume {mesh.volume!r} "
-                         f"(inverted faces?)")
+        raise ValueError(
+            f"{source}: mesh has non-positive volume {mesh.volume!r} (inverted faces?)"
+        )
     hull_volume = mesh.convex_hull.volume
     ratio = mesh.volume / hull_volume
     if ratio < 1.0 - _CONVEXITY_TOLERANCE:

@@ -24,8 +24,8 @@ __all__ = [
     "FINGERS",
     "FINGER_JOINT_KEYPOINTS",
     "KEYPOINT_NAMES",
-    "SEGMENT_NAMES",
     "SEGMENTS",
+    "SEGMENT_NAMES",
     "HandSkeleton",
 ]
 
@@ -91,7 +91,9 @@ class HandSkeleton:
             keypoints = np.asarray(self.keypoints, dtype=np.float64)
             radii = np.asarray(self.radii, dtype=np.float64)
         except (TypeError, ValueError) as e:
-            raise ValueError(f"HandSkeleton {self.name!r}: keypoints and radii must be numeric: {e}")
+            raise ValueError(
+                f"HandSkeleton {self.name!r}: keypoints and radii must be numeric: {e}"
+            )
         if keypoints.shape != (len(KEYPOINT_NAMES), 3):
             raise ValueError(
                 f"HandSkeleton {self.name!r}: keypoints must have shape "

@@ -1,0 +1,47 @@
+"""The grab-suite command: tasks table, experiment report, bench, errors."""
+
+import json
+import subprocess
+import sys
+
+from grab_suite import cli
+
+
+def test_tasks_table(capsys):
+    assert cli.main(["tasks", "--tag", "thesis"]) == 0
+    out = capsys.readouterr().out
+    assert "stabilize_exponential_noslip" in out and "all" in out
+    assert "cube_small" not in out
+
+
+def test_console_script_is_installed():
+    out = subprocess.run(
+        [sys.executable, "-m", "grab_suite.cli", "tasks"],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    assert "pyramid_large" in out
+
+
+def test_unknown_tag_is_a_clear_error(capsys):
+    assert cli.main(["tasks", "--tag", "nope"]) == 2
+    assert "unknown tag 'nope'" in capsys.readouterr().err
+
+
+def test_experiment_writes_report(tmp_path, capsys):
+    out = tmp_path / "report"
+    assert cli.main(["experiment", "--out", str(out), "--episodes", "1"]) == 0
+    assert str(out) in capsys.readouterr().out
+    results = json.loads((out / "results.json").read_text())
+    assert results["summary"]["n_episodes"] == 12
+    assert all(0.0 <= r["relative_duration"] <= 1.0 for r in results["records"])
+    assert (out / "durations.png").stat().st_size > 1000
+    assert "stand-in" in (out / "report.md").read_text()
+
+
+def test_bench_prints_ratio(capsys):
+    assert cli.main(["bench", "--steps", "20", "--repeats", "1"]) == 0
+    out = capsys.readouterr().out
+    ratio = float(out.split("ratio env/raw:")[1].split()[0])
+    assert ratio > 0
