@@ -77,6 +77,10 @@ def _resolve_size(shape: str, size: str | float) -> float:
     return size
 
 
+def _default_name(shape: str, size: str | float) -> str:
+    return f"{shape}_{size}" if isinstance(size, str) else shape
+
+
 def _check_mass(mass: float | None, density: float) -> None:
     if mass is not None and not (np.isfinite(mass) and mass > 0):
         raise ValueError(f"mass must be positive and finite, got {mass!r}")
@@ -129,12 +133,24 @@ class _Primitive(Prop):
     """A prop with a single MuJoCo primitive geom and density- or mass-based inertia."""
 
     _SHAPE: str
+    _GEOM_TYPE: str
 
-    def _add_geom(self, geom_type: str, size: list[float], mass: float | None, density: float):
+    def _build_geom(
+        self,
+        size: str | float,
+        geom_size: list[float],
+        mass: float | None,
+        density: float,
+        name: str | None,
+        params: physics_defaults.PhysicsParameters,
+    ) -> None:
+        _check_mass(mass, density)
+        self._make_body(name or _default_name(self._SHAPE, size))
         kwargs = {"mass": mass} if mass is not None else {"density": density}
         self._geom = self._body.add(
-            "geom", name=_GEOM, type=geom_type, size=size, rgba=_RGBA, **kwargs
+            "geom", name=_GEOM, type=self._GEOM_TYPE, size=geom_size, rgba=_RGBA, **kwargs
         )
+        self._finish(params)
 
     @property
     def shape(self) -> str:
@@ -144,7 +160,7 @@ class _Primitive(Prop):
 class Cube(_Primitive):
     """A cube of edge ``size`` (name or metres)."""
 
-    _SHAPE = "cube"
+    _SHAPE, _GEOM_TYPE = "cube", "box"
 
     def _build(
         self,
@@ -155,18 +171,14 @@ class Cube(_Primitive):
         name: str | None = None,
         params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
     ) -> None:
-        edge = _resolve_size("cube", size)
-        _check_mass(mass, density)
-        self.edge = edge
-        self._make_body(name or (f"cube_{size}" if isinstance(size, str) else "cube"))
-        self._add_geom("box", [edge / 2] * 3, mass, density)
-        self._finish(params)
+        self.edge = _resolve_size("cube", size)
+        self._build_geom(size, [self.edge / 2] * 3, mass, density, name, params)
 
 
 class Sphere(_Primitive):
     """A sphere of diameter ``size`` (name or metres)."""
 
-    _SHAPE = "sphere"
+    _SHAPE, _GEOM_TYPE = "sphere", "sphere"
 
     def _build(
         self,
@@ -177,18 +189,14 @@ class Sphere(_Primitive):
         name: str | None = None,
         params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
     ) -> None:
-        diameter = _resolve_size("sphere", size)
-        _check_mass(mass, density)
-        self.diameter = diameter
-        self._make_body(name or (f"sphere_{size}" if isinstance(size, str) else "sphere"))
-        self._add_geom("sphere", [diameter / 2], mass, density)
-        self._finish(params)
+        self.diameter = _resolve_size("sphere", size)
+        self._build_geom(size, [self.diameter / 2], mass, density, name, params)
 
 
 class Cylinder(_Primitive):
     """A cylinder of diameter ``size`` and ``height`` (defaults to the diameter), axis +z."""
 
-    _SHAPE = "cylinder"
+    _SHAPE, _GEOM_TYPE = "cylinder", "cylinder"
 
     def _build(
         self,
@@ -200,13 +208,9 @@ class Cylinder(_Primitive):
         name: str | None = None,
         params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
     ) -> None:
-        diameter = _resolve_size("cylinder", size)
-        height = diameter if height is None else _resolve_size("cylinder", height)
-        _check_mass(mass, density)
-        self.diameter, self.height = diameter, height
-        self._make_body(name or (f"cylinder_{size}" if isinstance(size, str) else "cylinder"))
-        self._add_geom("cylinder", [diameter / 2, height / 2], mass, density)
-        self._finish(params)
+        self.diameter = _resolve_size("cylinder", size)
+        self.height = self.diameter if height is None else _resolve_size("cylinder", height)
+        self._build_geom(size, [self.diameter / 2, self.height / 2], mass, density, name, params)
 
 
 class MeshProp(Prop):
@@ -381,7 +385,7 @@ class Pyramid(MeshProp):
             pyramid_mesh(edge, height),
             mass=mass,
             density=density,
-            name=name or (f"pyramid_{size}" if isinstance(size, str) else "pyramid"),
+            name=name or _default_name("pyramid", size),
             source=f"pyramid(edge={edge})",
             shape="pyramid",
             params=params,
