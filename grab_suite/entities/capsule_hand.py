@@ -39,6 +39,7 @@ __all__ = [
     "CapsuleHand",
     "CapsuleHandObservables",
     "JointSpec",
+    "joint_specs",
 ]
 
 # Joints of each finger, proximal to distal (issue 2: fingers MCP abduction,
@@ -127,10 +128,14 @@ def _orthogonal(v: np.ndarray, to: np.ndarray, what: str) -> np.ndarray:
     return _unit(v - np.dot(v, to) * to, what)
 
 
-def _joint_specs(
-    skeleton: HandSkeleton, force_limits: Mapping[str, float]
+def joint_specs(
+    skeleton: HandSkeleton, force_limits: Mapping[str, float] = DEFAULT_FORCE_LIMITS
 ) -> dict[str, list[JointSpec]]:
-    """Joint axes, ranges and limits for each finger, in the wrist frame."""
+    """Joint axes, ranges and motor limits for each finger, in the wrist frame.
+
+    The first two specs of a finger act at its proximal body (in that order),
+    the third and fourth at its middle and distal bodies.
+    """
     palmar = skeleton.palmar_normal  # out of the palm: -z for the default hand
     specs: dict[str, list[JointSpec]] = {}
     for finger in FINGERS:
@@ -209,7 +214,7 @@ class CapsuleHand(composer.Entity):
         if not (np.isfinite(density) and density > 0):
             raise ValueError(f"density must be > 0, got {density!r}")
         self._skeleton = skeleton
-        self._joint_specs = _joint_specs(skeleton, limits)
+        self._joint_specs = joint_specs(skeleton, limits)
 
         root = mjcf.RootElement(model=name)
         self._mjcf_root = root

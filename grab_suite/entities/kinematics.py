@@ -1,0 +1,74 @@
+"""Forward kinematics of the capsule hand in numpy, identical to MuJoCo's.
+
+Used where compiling a model would be wasteful (retargeting fits thousands of
+poses). ``tests/test_kinematics.py`` checks it against MuJoCo to 1e-9 m.
+
+Every body frame of the hand is parallel to the wrist frame at rest, and each
+body's joints act at its origin, in MJCF order (the proximal body has two).
+So a body's rotation is its parent's times the product of its joints'
+rotations about their axes (given in the wrist frame = the body's frame at
+rest), as in ``mj_kinematics``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from grab_suite.entities.capsule_hand import joint_specs
+from grab_suite.entities.skeleton import FINGERS, HandSkeleton
+
+__all__ = ["forward_kinematics", "joint_axes", "joint_ranges"]
+
+
+def joint_axes(skeleton: HandSkeleton) -> np.ndarray:
+    """(20, 3) joint axes in the wrist frame, in joint order."""
+    specs = joint_specs(skeleton)
+    return np.array([s.axis for f in FINGERS for s in specs[f]])
+
+
+def joint_ranges(skeleton: HandSkeleton) -> np.ndarray:
+    """(20, 2) joint ranges in rad, in joint order."""
+    specs = joint_specs(skeleton)
+    return np.array([s.range for f in FINGERS for s in specs[f]])
+
+
+def forward_kinematics(
+    skeleton: HandSkeleton, qpos: np.ndarray, axes: np.ndarray | None = None
+) -> np.ndarray:
+    """Keypoints of the posed hand in the wrist frame.
+
+    Args:
+      skeleton: The rest pose.
+      qpos: (..., 20) joint angles in rad, in ``CapsuleHand.joints`` order.
+      axes: (20, 3) joint axes; computed from the skeleton if None (pass them
+        when calling repeatedly).
+
+    Returns:
+      (..., 21, 3) keypoints ordered as ``KEYPOINT_NAMES``.
+    """
+    qpos = np.asarray(qpos, dtype=np.float64)
+    if qpos.shape[-1] != 20:
+        raise ValueError(f"qpos must have 20 joint angles in its last axis, got {qpos.shape}")
+    axes = joint_axes(skeleton) if axes is None else axes
+    batch = qpos.shape[:-1]
+    q = qpos.reshape(-1, 20)
+    kp = skeleton.keypoints
+    out = np.empty((q.shape[0], 21, 3))
+    out[:, 0] = kp[0]
+    for f in range(5):
+        j = 4 * f
+        base = 1 + 4 * f  # index of the finger's first keypoint (MCP / CMC)
+        rot = _rotations(axes[j], q[:, j]) @ _rotations(axes[j + 1], q[:, j + 1])
+        pos = np.broadcast_to(kp[base], (q.shape[0], 3)).copy()
+        out[:, base] = pos
+        for k in range(1, 4):
+            pos = pos + np.einsum("nij,j->ni", rot, kp[base + k] - kp[base + k - 1])
+            out[:, base + k] = pos
+            if k < 3:
+                rot = rot @ _rotations(axes[j + 1 + k], q[:, j + 1 + k])
+    return out.reshape(*batch, 21, 3)
+
+
+def _rotations(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    return Rotation.from_rotvec(np.outer(angles, axis)).as_matrix()
