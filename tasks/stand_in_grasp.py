@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import dataclasses
 
-import mujoco
 import numpy as np
 from dm_control import mjcf
 
 from grab_suite.entities import FINGERS, CapsuleHand, Prop
+from grab_suite.geometry import min_geom_distance
 
 __all__ = ["StandInGrasp", "close_fingers"]
 
@@ -37,7 +37,6 @@ DEFAULT_PENETRATION = 0.0005
 DEFAULT_GRIP_FRACTION = 0.03
 _SCAN_STEPS = 50
 _BISECTIONS = 20
-_DISTMAX = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,11 +56,6 @@ class StandInGrasp:
     object_quat: np.ndarray
     joint_torques: np.ndarray
     fingers_in_contact: tuple[str, ...]
-
-
-def _min_distance(physics: mjcf.Physics, geoms: np.ndarray, target: int) -> float:
-    m, d = physics.model.ptr, physics.data.ptr
-    return min(mujoco.mj_geomDistance(m, d, int(g), target, _DISTMAX, None) for g in geoms)
 
 
 def close_fingers(
@@ -92,7 +86,7 @@ def close_fingers(
     def object_at(z: float) -> float:
         prop.set_pose(physics, position=[centre[0], centre[1], z], quaternion=object_quat)
         physics.forward()
-        return _min_distance(physics, palm_geoms, target)
+        return min_geom_distance(physics, palm_geoms, target)
 
     # Start well below the palm, then bisect the height to the target depth.
     low, high = centre[2] - 0.3, centre[2]
@@ -123,7 +117,7 @@ def close_fingers(
             q[flex] = angles(s)
             joints.qpos = q
             physics.forward()
-            return _min_distance(physics, geoms, target)
+            return min_geom_distance(physics, geoms, target)
 
         # Scan from full extension towards flexion for the first touch, so a
         # finger that penetrates at rest is opened until it just touches.
