@@ -151,11 +151,13 @@ def joint_specs(
         else:
             towards = palmar
         axes = []
-        # Two axes at the first joint: abduction about the palmar-ish normal,
-        # flexion perpendicular to the segment and the closing direction.
+        # Two axes at the first joint: flexion perpendicular to the segment
+        # and the closing direction, and abduction perpendicular to both.
+        # Positive abduction moves a finger towards the thumb side (radial)
+        # and the thumb out of the palm plane (palmar abduction).
         d0 = _unit(kp[1] - kp[0], f"{finger} proximal")
         flex0 = _unit(np.cross(d0, _orthogonal(towards, d0, finger)), finger)
-        abd0 = _unit(np.cross(flex0, d0), finger)
+        abd0 = _unit(np.cross(d0, flex0), finger)
         axes += [abd0, flex0]
         for k in (1, 2):
             d = _unit(kp[k + 1] - kp[k], f"{finger} segment {k}")

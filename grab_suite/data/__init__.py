@@ -1,0 +1,43 @@
+"""Human grasp data: episodes, GRAB + MANO import, retargeting, trajectories.
+
+``load_episodes`` is the entry point::
+
+    from grab_suite.data import load_episodes
+    train = load_episodes(split='train', objects=['cube_medium'])
+"""
+
+from grab_suite.data.episode import (
+    EPISODES_ENV_VAR,
+    INTENTS,
+    OBJECT_NAMES,
+    Episode,
+    EpisodeFormatError,
+    embedded_episodes_dir,
+    load_episode,
+    load_episodes,
+    save_episode,
+    write_episode_dir,
+)
+from grab_suite.data.trajectory import WristTrajectory
+
+__all__ = [
+    "EPISODES_ENV_VAR",
+    "INTENTS",
+    "OBJECT_NAMES",
+    "Episode",
+    "EpisodeFormatError",
+    "WristTrajectory",
+    "embedded_episodes_dir",
+    "episode_trajectory",
+    "load_episode",
+    "load_episodes",
+    "save_episode",
+    "write_episode_dir",
+]
+
+
+def episode_trajectory(episode: Episode, **smoothing: float) -> WristTrajectory:
+    """The smoothed wrist trajectory of an episode (thesis Sec. 3.8)."""
+    return WristTrajectory.from_samples(
+        episode.times, episode.wrist_pos, episode.wrist_quat, **smoothing
+    )

@@ -1,0 +1,661 @@
+"""A deterministic generator of **synthetic** human-like grasp episodes.
+
+GRAB and MANO may not be redistributed, so the suite ships episodes made by
+this generator instead, labelled ``source="synthetic"`` everywhere. They are
+built to exercise every stage of the real pipeline:
+
+* **Subjects.** Hand sizes drawn from adult anthropometric ranges (see
+  ``HAND_LENGTH_MM``), five women and five men as in GRAB (thesis Sec. 3.3);
+  each subject's skeleton is the default hand scaled to its hand length and
+  breadth.
+* **Grasps.** A grasp type suited to the object's size (pinch, tripod,
+  precision, power), found by closing the fingers onto the object in MuJoCo
+  with ``mj_geomDistance`` (thumb opposing the fingers, or the palm).
+* **Mocap errors.** The errors the thesis found in real GRAB grasps (Sec.
+  3.3, 3.6): contact fingers are left hovering above the surface or pushed
+  into it, on purpose, so that pose adaptation (issue 4) has real work to do.
+  The erroneous pose is observed as noisy keypoints and retargeted with the
+  same least-squares fit as GRAB data (``grab_suite.data.retarget``).
+* **Wrist motion.** Minimum-jerk movements for the four GRAB intents (lift,
+  pass, offhand, use), sampled at GRAB's 120 Hz with mocap-like wobble and
+  physiological tremor.
+
+Every episode is a pure function of ``(config.seed, subject, object, intent)``,
+so any sample can be regenerated on its own and compared with the shipped file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+
+import numpy as np
+from dm_control import mjcf
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation, Slerp
+from tqdm import tqdm
+
+from grab_suite.data.episode import INTENTS, OBJECT_NAMES, Episode
+from grab_suite.data.retarget import fit_joint_angles
+from grab_suite.data.trajectory import WristTrajectory
+from grab_suite.entities import FINGERS, CapsuleHand, GraspArena, HandSkeleton, make_prop
+from grab_suite.entities.kinematics import forward_kinematics, joint_ranges
+from grab_suite.entities.skeleton import KEYPOINT_NAMES
+from grab_suite.geometry import min_geom_distance, rotation_aligning, wxyz, xyzw
+
+__all__ = [
+    "GRASP_TYPES",
+    "HAND_BREADTH_MM",
+    "HAND_LENGTH_MM",
+    "Subject",
+    "SyntheticConfig",
+    "make_subjects",
+    "synthesize_episode",
+    "synthesize_episodes",
+]
+
+# Adult hand length (wrist crease to middle fingertip) and breadth (across the
+# knuckles), mean and SD in mm: Pheasant & Haslegrave (2006), "Bodyspace:
+# Anthropometry, Ergonomics and the Design of Work", 3rd ed., Table 10.1
+# (British adults 19-65): length 189 (10) men, 174 (9) women; breadth 87 (5)
+# men, 76 (4) women.
+HAND_LENGTH_MM = {"male": (189.0, 10.0), "female": (174.0, 9.0)}
+HAND_BREADTH_MM = {"male": (87.0, 5.0), "female": (76.0, 4.0)}
+# Draws are clipped to +-2 SD (the 2.5th-97.5th percentile range).
+_CLIP_SD = 2.0
+
+# Grasp types by object size (after the GRASP taxonomy, Feix et al. 2016,
+# IEEE Trans. Human-Machine Systems 46(1)): small objects in a pinch or
+# tripod, medium ones in a tripod, a four-finger precision grasp or a power
+# grasp, large ones in a five-finger precision or a power grasp.
+GRASP_TYPES: dict[str, tuple[str, ...]] = {
+    "pinch": ("thumb", "index"),
+    "tripod": ("thumb", "index", "middle"),
+    "precision": ("thumb", "index", "middle", "ring"),
+    "precision5": ("thumb", "index", "middle", "ring", "pinky"),
+    "power": ("thumb", "index", "middle", "ring", "pinky"),
+}
+_GRASPS_BY_SIZE = {
+    "small": ("pinch", "tripod"),
+    "medium": ("tripod", "precision", "power"),
+    "large": ("precision5", "power"),
+}
+
+# Closing paths in joint space (rad): each finger moves from its open pose to
+# its closed pose as s goes from 0 to 1. Finger order: abduction, MCP, PIP,
+# DIP; thumb: CMC abduction, CMC flexion, MCP, IP.
+_FINGER_OPEN = np.array([0.0, 0.0, 0.0, 0.0])
+_FINGER_CLOSED = np.array([0.0, 1.4, 1.6, 1.1])
+_THUMB_OPEN = np.array([1.0, -0.25, -0.1, -0.2])
+# The thumb's closing path reaches opposition (its tip on the fingertips'
+# centroid) when the fingers are this far along theirs; it continues beyond.
+_S_MEET = 0.7
+_CONTACT_DEPTH = 0.0005  # contact distance of a correct contact (m), half the solimp width
+_SCAN_STEPS = 60
+_BISECTIONS = 24
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticConfig:
+    """Parameters of the synthetic set; the defaults made the shipped set.
+
+    Attributes:
+      seed: Root seed; every episode's generator derives from it.
+      n_subjects: Number of synthetic subjects (half women, half men).
+      objects: Object names to generate.
+      intents: GRAB intents to generate.
+      frame_rate: Mocap rate in Hz (GRAB: 120, issue 3 / GRAB ``framerate``).
+      position_wobble_m: SD of white position noise per sample: optical mocap
+        marker jitter is sub-millimetre.
+      orientation_wobble_deg: SD of white orientation noise per sample.
+      tremor_amplitude_m: Amplitude of physiological tremor (8-12 Hz, a few
+        tenths of a millimetre at the hand).
+      keypoint_noise_m: SD of the noise on the observed hand keypoints that
+        are retargeted (the MANO fit error of a real capture).
+      hover_probability, penetration_probability: Chance that a contact
+        finger is observed hovering / penetrating (thesis Sec. 3.3: "most
+        instances of assumed contact ... underpenetrate ... or overpenetrate").
+      hover_range_m, penetration_range_m: Size of those errors, uniform.
+    """
+
+    seed: int = 0
+    n_subjects: int = 10
+    objects: tuple[str, ...] = OBJECT_NAMES
+    intents: tuple[str, ...] = INTENTS
+    frame_rate: float = 120.0
+    position_wobble_m: float = 0.0005
+    orientation_wobble_deg: float = 0.3
+    tremor_amplitude_m: float = 0.0002
+    keypoint_noise_m: float = 0.0015
+    hover_probability: float = 0.4
+    penetration_probability: float = 0.4
+    hover_range_m: tuple[float, float] = (0.001, 0.004)
+    penetration_range_m: tuple[float, float] = (0.001, 0.005)
+
+
+@dataclasses.dataclass(frozen=True)
+class Subject:
+    id: str
+    gender: str
+    hand_length_mm: float
+    hand_breadth_mm: float
+    skeleton: HandSkeleton
+
+
+def _rng(*keys: object) -> np.random.Generator:
+    """A generator seeded from a stable digest of ``keys`` (not Python's hash)."""
+    digest = hashlib.sha256(repr(keys).encode()).digest()
+    return np.random.default_rng(int.from_bytes(digest[:8], "little"))
+
+
+def make_subjects(config: SyntheticConfig = SyntheticConfig()) -> list[Subject]:
+    """The synthetic subjects: alternating women and men, sizes from ``HAND_*_MM``."""
+    base = HandSkeleton.default()
+    base_length = 1e3 * np.linalg.norm(base.keypoint("middle_tip"))
+    base_breadth = 1e3 * (
+        base.keypoint("index_mcp")[1]
+        - base.keypoint("pinky_mcp")[1]
+        + base.radii[4 + 1]
+        + base.radii[16 + 1]
+    )
+    subjects = []
+    for i in range(config.n_subjects):
+        gender = "female" if i % 2 == 0 else "male"
+        rng = _rng(config.seed, "subject", i)
+        (lm, ls), (bm, bs) = HAND_LENGTH_MM[gender], HAND_BREADTH_MM[gender]
+        length = lm + ls * float(np.clip(rng.standard_normal(), -_CLIP_SD, _CLIP_SD))
+        breadth = bm + bs * float(np.clip(rng.standard_normal(), -_CLIP_SD, _CLIP_SD))
+        sx, sy = length / base_length, breadth / base_breadth
+        scale = np.array([sx, sy, 0.5 * (sx + sy)])
+        skeleton = HandSkeleton(base.keypoints * scale, base.radii * sy, f"syn_s{i + 1}")
+        subjects.append(Subject(f"syn_s{i + 1}", gender, length, breadth, skeleton))
+    return subjects
+
+
+# -- grasp synthesis ----------------------------------------------------------
+
+
+class _GraspModel:
+    """A compiled hand + object model for grasp searches (the hand at the origin)."""
+
+    def __init__(self, skeleton: HandSkeleton, object_name: str) -> None:
+        self.hand = CapsuleHand(skeleton)
+        self.prop = make_prop(object_name)
+        arena = GraspArena()
+        arena.add_free_entity(self.hand)
+        arena.add_free_entity(self.prop)
+        self.physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+        self.physics.model.opt.gravity[:] = 0
+        self.hand.set_pose(self.physics, position=np.zeros(3), quaternion=[1.0, 0, 0, 0])
+        self.joints = self.physics.bind(self.hand.joints)
+        self.target = int(self.physics.bind(self.prop.geom).element_id)
+        self.finger_geoms = {
+            f: [int(self.physics.bind(g).element_id) for g in self.hand.finger_geoms(f)]
+            for f in FINGERS
+        }
+        self.palm_geoms = [
+            int(self.physics.bind(g).element_id)
+            for g in (self.hand.palm_geom, *self.hand.segment_geoms[::4])
+        ]
+        self.ranges = joint_ranges(skeleton)
+
+    def place(self, pos: np.ndarray, quat: np.ndarray) -> None:
+        self.prop.set_pose(self.physics, position=pos, quaternion=quat)
+
+    def distance(self, qpos: np.ndarray, geoms: Sequence[int]) -> float:
+        self.joints.qpos = qpos
+        self.physics.forward()
+        return min_geom_distance(self.physics, geoms, self.target)
+
+
+def _closing_path(model: _GraspModel, finger: str, thumb_closed: np.ndarray):
+    f = FINGERS.index(finger)
+    lo, hi = model.ranges[4 * f : 4 * f + 4].T
+    open_, closed = _FINGER_OPEN, _FINGER_CLOSED
+    if finger == "thumb":
+        open_, closed = _THUMB_OPEN, thumb_closed
+        open_ = np.clip(open_, lo, hi)
+        return lambda s: np.clip(open_ + (s / _S_MEET) * (closed - open_), lo, hi)
+    open_, closed = np.clip(open_, lo, hi), np.clip(closed, lo, hi)
+    return lambda s: open_ + s * (closed - open_)
+
+
+def _thumb_opposition(skeleton: HandSkeleton, fingers: Sequence[str], s: float) -> np.ndarray:
+    """Thumb angles that bring its tip to the participating fingertips' centroid."""
+    ranges = joint_ranges(skeleton)
+    q = np.zeros(20)
+    for finger in fingers:
+        if finger != "thumb":
+            f = FINGERS.index(finger)
+            q[4 * f : 4 * f + 4] = _FINGER_OPEN + s * (_FINGER_CLOSED - _FINGER_OPEN)
+    tips = [KEYPOINT_NAMES.index(f"{f}_tip") for f in fingers if f != "thumb"]
+    thumb_tip = KEYPOINT_NAMES.index("thumb_tip")
+
+    def residual(qt):
+        full = q.copy()
+        full[:4] = qt
+        kp = forward_kinematics(skeleton, full)
+        return kp[thumb_tip] - kp[tips].mean(axis=0)
+
+    lo, hi = ranges[:4, 0], ranges[:4, 1]
+    fit = least_squares(residual, np.clip(np.zeros(4), lo + 1e-6, hi - 1e-6), bounds=(lo, hi))
+    return fit.x
+
+
+def _first_contact(
+    model: _GraspModel, q: np.ndarray, finger: str, path: Callable, depth: float
+) -> float | None:
+    """Smallest s at which ``finger`` reaches contact distance ``-depth``; None if never."""
+    f = FINGERS.index(finger)
+    geoms = model.finger_geoms[finger]
+
+    def dist(s: float) -> float:
+        trial = q.copy()
+        trial[4 * f : 4 * f + 4] = path(s)
+        return model.distance(trial, geoms)
+
+    if dist(0.0) <= -depth:
+        return None  # touches even fully open: the object is in the way
+    previous = 0.0
+    for s in np.linspace(0.0, 1.0, _SCAN_STEPS + 1)[1:]:
+        if dist(s) <= -depth:
+            lo, hi = previous, s
+            for _ in range(_BISECTIONS):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if dist(mid) > -depth else (lo, mid)
+            return hi
+        previous = s
+    return None
+
+
+def _solve_for_distance(
+    model: _GraspModel,
+    q: np.ndarray,
+    finger: str,
+    path: Callable,
+    lo: float,
+    hi: float,
+    target: float,
+) -> float:
+    """s in [lo, hi] where the finger's distance to the object equals ``target``."""
+    f = FINGERS.index(finger)
+    geoms = model.finger_geoms[finger]
+
+    def dist(s: float) -> float:
+        trial = q.copy()
+        trial[4 * f : 4 * f + 4] = path(s)
+        return model.distance(trial, geoms)
+
+    for _ in range(_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if dist(mid) > target else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def _object_quat(object_name: str, direction: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Object orientation: its x axis along the opposition ``direction``, random roll."""
+    roll = Rotation.from_rotvec(
+        direction / np.linalg.norm(direction) * rng.uniform(-np.pi / 6, np.pi / 6)
+    )
+    rot = roll * rotation_aligning([1.0, 0, 0], direction)
+    if object_name.startswith("pyramid"):
+        # The pyramid's base (-z) faces the palm (+z of the object away from it).
+        rot = rot * Rotation.from_rotvec([0, 0, rng.uniform(-np.pi / 4, np.pi / 4)])
+    return wxyz(rot.as_quat())
+
+
+def _synthesize_grasp(
+    model: _GraspModel,
+    skeleton: HandSkeleton,
+    object_name: str,
+    grasp_type: str,
+    rng: np.random.Generator,
+) -> dict | None:
+    """A grasp of the requested type, or None if the fingers cannot close on the object."""
+    fingers = GRASP_TYPES[grasp_type]
+    size = model.prop.edge if hasattr(model.prop, "edge") else model.prop.diameter
+    q = np.zeros(20)
+    if grasp_type == "power":
+        # Object against the palm (wrist frame: below it), fingers wrap it.
+        centre = model.physics.bind(model.hand.palm_geom).pos.copy()
+        quat = _object_quat(object_name, np.array([0.0, 1.0, 0.0]), rng)
+        low, high = centre[2] - 0.3, centre[2]
+        for _ in range(40):
+            mid = 0.5 * (low + high)
+            model.place([centre[0], centre[1], mid], quat)
+            model.physics.forward()
+            if min_geom_distance(model.physics, model.palm_geoms, model.target) > -_CONTACT_DEPTH:
+                low = mid
+            else:
+                high = mid
+        pos = np.array([centre[0], centre[1], low])
+        thumb_closed = _thumb_opposition(skeleton, fingers, _S_MEET)
+    else:
+        # Aperture: the closing fraction at which thumb tip and fingertip
+        # centroid are as far apart as the object is wide (plus the pads).
+        thumb_closed = _thumb_opposition(skeleton, fingers, _S_MEET)
+        tips = [KEYPOINT_NAMES.index(f"{f}_tip") for f in fingers if f != "thumb"]
+        thumb_tip = KEYPOINT_NAMES.index("thumb_tip")
+        needed = size + 2 * skeleton.radii[3] + 0.004
+        best = None
+        for s in np.linspace(0.0, 1.0, 41):
+            trial = q.copy()
+            for finger in fingers:
+                f = FINGERS.index(finger)
+                trial[4 * f : 4 * f + 4] = _closing_path(model, finger, thumb_closed)(s)
+            kp = forward_kinematics(skeleton, trial)
+            a, b = kp[thumb_tip], kp[tips].mean(axis=0)
+            if np.linalg.norm(a - b) >= needed:
+                best = (a, b)
+        if best is None:
+            return None
+        a, b = best
+        pos = 0.5 * (a + b)
+        quat = _object_quat(object_name, b - a, rng)
+    model.place(pos, quat)
+    model.physics.forward()
+    if min_geom_distance(model.physics, model.palm_geoms, model.target) < -0.002:
+        return None  # the object would sit inside the palm
+    contacts = {}
+    for finger in fingers:
+        path = _closing_path(model, finger, thumb_closed)
+        s = _first_contact(model, q, finger, path, _CONTACT_DEPTH)
+        if s is None:
+            continue
+        f = FINGERS.index(finger)
+        q[4 * f : 4 * f + 4] = path(s)
+        contacts[finger] = s
+    if grasp_type == "power":
+        # The palm opposes the fingers: at least three fingers must close on it.
+        if len(contacts) < 3:
+            return None
+    elif "thumb" not in contacts or len(contacts) < 2:
+        return None  # precision grasps need the thumb opposing a finger
+    return {
+        "qpos": q,
+        "object_pos": pos,
+        "object_quat": quat,
+        "contacts": contacts,
+        "thumb_closed": thumb_closed,
+        "grasp_type": grasp_type,
+    }
+
+
+def _inject_errors(
+    model: _GraspModel, grasp: dict, config: SyntheticConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, dict[str, list]]:
+    """Moves contact fingers to hovering or penetrating poses, as mocap does."""
+    q = grasp["qpos"].copy()
+    errors = {}
+    for finger, s in grasp["contacts"].items():
+        path = _closing_path(model, finger, grasp["thumb_closed"])
+        u = rng.uniform()
+        f = FINGERS.index(finger)
+        if u < config.hover_probability:
+            gap = rng.uniform(*config.hover_range_m)
+            s_err = _solve_for_distance(model, q, finger, path, 0.0, s, gap)
+            errors[finger] = ["hover", round(gap, 6)]
+        elif u < config.hover_probability + config.penetration_probability:
+            depth = rng.uniform(*config.penetration_range_m)
+            s_err = _solve_for_distance(model, q, finger, path, s, 1.0, -depth)
+            errors[finger] = ["penetrate", round(depth, 6)]
+        else:
+            continue
+        q[4 * f : 4 * f + 4] = path(s_err)
+    return q, errors
+
+
+# -- wrist motion -------------------------------------------------------------
+
+
+def _min_jerk(tau: np.ndarray) -> np.ndarray:
+    """Minimum-jerk profile 10 t^3 - 15 t^4 + 6 t^5 (Flash & Hogan 1985)."""
+    tau = np.clip(tau, 0.0, 1.0)
+    return tau**3 * (10 - 15 * tau + 6 * tau**2)
+
+
+def _segments(intent: str, rng: np.random.Generator) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """Movement segments (duration s, displacement m, rotation vector rad) per intent.
+
+    Displacements are in the world frame; durations and amplitudes are those
+    of everyday reach-and-transport movements (peak accelerations of a few
+    m/s^2).
+    """
+    u = rng.uniform
+    hold = (u(0.25, 0.4), np.zeros(3), np.zeros(3))
+    if intent == "lift":
+        up = np.array([0.0, 0.0, u(0.15, 0.3)])
+        return [
+            hold,
+            (u(0.8, 1.3), up, np.zeros(3)),
+            (u(0.3, 0.8), np.zeros(3), np.zeros(3)),
+            (u(0.8, 1.3), -up, np.zeros(3)),
+            hold,
+        ]
+    if intent == "pass":
+        move = np.array([u(0.2, 0.4), u(-0.2, 0.2), u(0.1, 0.2)])
+        return [hold, (u(0.9, 1.4), move, [0.0, 0.0, u(-0.8, 0.8)]), hold]
+    if intent == "offhand":
+        move = np.array([u(-0.05, 0.05), -u(0.2, 0.35), u(0.05, 0.15)])
+        return [hold, (u(1.0, 1.5), move, [u(0.8, 1.5), 0.0, 0.0]), hold]
+    if intent == "use":
+        lift = np.array([0.0, 0.0, u(0.08, 0.15)])
+        segments = [hold, (u(0.6, 0.9), lift, np.zeros(3))]
+        amplitude, period = u(0.25, 0.6), u(0.5, 1.0)
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        shake = np.array([0.0, u(0.02, 0.04), 0.0])
+        for k in range(4):  # two back-and-forth tilts
+            sign = 1.0 if k % 2 == 0 else -1.0
+            scale = 1.0 if k in (0, 3) else 2.0
+            segments.append(
+                (period / 2, sign * shake * scale / 2, sign * axis * amplitude * scale / 2)
+            )
+        segments.append(hold)
+        return segments
+    raise ValueError(f"unknown intent {intent!r}; valid: {', '.join(INTENTS)}")
+
+
+def _wrist_motion(
+    intent: str,
+    start_pos: np.ndarray,
+    start_rot: Rotation,
+    frame_rate: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Noise-free wrist trajectory sampled at ``frame_rate``: (T,3) and (T,4) wxyz."""
+    segments = _segments(intent, rng)
+    durations = np.array([d for d, _, _ in segments])
+    t = np.arange(int(np.floor(durations.sum() * frame_rate)) + 1) / frame_rate
+    positions = np.tile(start_pos, (len(t), 1)).astype(float)
+    rotations = [start_rot] * len(t)
+    t0 = 0.0
+    pos, rot = start_pos.astype(float), start_rot
+    for duration, displacement, rotvec in segments:
+        inside = (t >= t0) & (t <= t0 + duration)
+        after = t > t0 + duration
+        profile = _min_jerk((t[inside] - t0) / duration)
+        positions[inside] = pos + np.outer(profile, displacement)
+        positions[after] = pos + displacement
+        new_rot = Rotation.from_rotvec(rotvec) * rot
+        # Orientation: slerp between segment ends along the min-jerk profile.
+        slerp = Slerp([0.0, 1.0], Rotation.concatenate([rot, new_rot]))
+        for i in np.flatnonzero(inside):
+            rotations[i] = slerp(_min_jerk((t[i] - t0) / duration))
+        for i in np.flatnonzero(after):
+            rotations[i] = new_rot
+        pos, rot = pos + displacement, new_rot
+        t0 += duration
+    quats = wxyz(Rotation.concatenate(rotations).as_quat())
+    return positions, quats
+
+
+def _add_wobble(
+    positions: np.ndarray, quats: np.ndarray, config: SyntheticConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    t = np.arange(len(positions)) / config.frame_rate
+    tremor_hz = rng.uniform(8.0, 12.0)
+    tremor_dir = rng.normal(size=3)
+    tremor_dir /= np.linalg.norm(tremor_dir)
+    positions = (
+        positions
+        + rng.normal(0.0, config.position_wobble_m, positions.shape)
+        + config.tremor_amplitude_m
+        * np.outer(np.sin(2 * np.pi * tremor_hz * t + rng.uniform(0, 6.3)), tremor_dir)
+    )
+    noise = Rotation.from_rotvec(
+        rng.normal(0.0, np.radians(config.orientation_wobble_deg), (len(quats), 3))
+    )
+    quats = wxyz((noise * Rotation.from_quat(xyzw(quats))).as_quat())
+    return positions, quats
+
+
+# -- episodes -----------------------------------------------------------------
+
+
+def synthesize_episode(
+    subject: Subject,
+    object_name: str,
+    intent: str,
+    config: SyntheticConfig = SyntheticConfig(),
+    *,
+    model: _GraspModel | None = None,
+) -> Episode:
+    """One synthetic episode, a pure function of its arguments."""
+    if object_name not in OBJECT_NAMES:
+        raise ValueError(f"unknown object {object_name!r}; valid: {', '.join(OBJECT_NAMES)}")
+    if intent not in INTENTS:
+        raise ValueError(f"unknown intent {intent!r}; valid: {', '.join(INTENTS)}")
+    rng = _rng(config.seed, subject.id, object_name, intent)
+    model = model or _GraspModel(subject.skeleton, object_name)
+    size = object_name.split("_")[1]
+    options = list(_GRASPS_BY_SIZE[size])
+    rng.shuffle(options)
+    grasp = None
+    for grasp_type in [*options, "power"]:
+        grasp = _synthesize_grasp(model, subject.skeleton, object_name, grasp_type, rng)
+        if grasp is not None:
+            break
+    if grasp is None:
+        raise RuntimeError(f"no grasp found for {subject.id} / {object_name}")
+    observed_q, errors = _inject_errors(model, grasp, config, rng)
+
+    # Observe the pose as noisy keypoints and retarget it, as for GRAB.
+    keypoints = forward_kinematics(subject.skeleton, observed_q)
+    noisy = keypoints + rng.normal(0.0, config.keypoint_noise_m, keypoints.shape)
+    noisy[0] = 0.0  # the wrist is the frame's origin
+    fit = fit_joint_angles(subject.skeleton, noisy)
+
+    # Wrist motion: start above a table, palm between facing down and facing
+    # sideways, any heading.
+    start_rot = Rotation.from_rotvec([0, 0, rng.uniform(-np.pi, np.pi)]) * Rotation.from_rotvec(
+        [rng.uniform(-np.pi / 2, 0.0), 0, 0]
+    )
+    start_pos = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.25, 0.35)])
+    clean_pos, clean_quat = _wrist_motion(intent, start_pos, start_rot, config.frame_rate, rng)
+    wrist_pos, wrist_quat = _add_wobble(clean_pos, clean_quat, config, rng)
+    trajectory = WristTrajectory.from_samples(
+        np.arange(len(wrist_pos)) / config.frame_rate, wrist_pos, wrist_quat
+    )
+    fingers = np.array([f in grasp["contacts"] for f in FINGERS])
+    return Episode(
+        id=f"{subject.id}_{object_name}_{intent}",
+        subject=subject.id,
+        object_name=object_name,
+        intent=intent,
+        source="synthetic",
+        frame_rate=config.frame_rate,
+        skeleton=subject.skeleton,
+        initial_qpos=fit.qpos,
+        object_pos=grasp["object_pos"],
+        object_quat=grasp["object_quat"] / np.linalg.norm(grasp["object_quat"]),
+        wrist_pos=wrist_pos,
+        wrist_quat=wrist_quat / np.linalg.norm(wrist_quat, axis=1, keepdims=True),
+        fingers_in_contact=fingers,
+        fit_error_mm=1e3 * fit.rms_error_m,
+        metadata={
+            "generator": "grab_suite.data.synthetic",
+            "seed": config.seed,
+            "gender": subject.gender,
+            "hand_length_mm": round(subject.hand_length_mm, 3),
+            "hand_breadth_mm": round(subject.hand_breadth_mm, 3),
+            "grasp_type": grasp["grasp_type"],
+            "injected_errors": errors,
+            "max_linear_acceleration_m_s2": trajectory.max_linear_acceleration,
+            "max_angular_acceleration_rad_s2": trajectory.max_angular_acceleration,
+        },
+    )
+
+
+def _synthesize_group(
+    config: SyntheticConfig, subject_index: int, object_name: str, intents: Sequence[str]
+) -> list[Episode | str]:
+    """Episodes of one subject and object (one compiled model); errors as strings."""
+    subject = make_subjects(config)[subject_index]
+    model = _GraspModel(subject.skeleton, object_name)
+    out: list[Episode | str] = []
+    for intent in intents:
+        try:
+            out.append(synthesize_episode(subject, object_name, intent, config, model=model))
+        except RuntimeError as e:
+            out.append(f"{subject.id}_{object_name}_{intent}: {e}")
+    return out
+
+
+def synthesize_episodes(
+    config: SyntheticConfig = SyntheticConfig(),
+    *,
+    workers: int = 1,
+    progress: bool = True,
+    only: Sequence[tuple[int, str, str]] | None = None,
+) -> tuple[list[Episode], list[str]]:
+    """All episodes of ``config`` (subject x object x intent), or just ``only``.
+
+    Args:
+      config: What to generate.
+      workers: Processes to use; the result does not depend on it.
+      progress: Show a progress bar.
+      only: (subject index, object, intent) triples to generate instead of all.
+
+    Returns:
+      The episodes in job order, and a line for each one that failed.
+    """
+
+    jobs = (
+        only
+        if only is not None
+        else [
+            (i, obj, intent)
+            for i in range(config.n_subjects)
+            for obj in config.objects
+            for intent in config.intents
+        ]
+    )
+    groups: dict[tuple[int, str], list[str]] = {}
+    for i, obj, intent in jobs:
+        groups.setdefault((i, obj), []).append(intent)
+    bar = tqdm(total=len(jobs), desc="synthesize", unit="ep", disable=not progress)
+    results: dict[tuple[int, str], list[Episode | str]] = {}
+    if workers <= 1:
+        for (i, obj), intents in groups.items():
+            results[(i, obj)] = _synthesize_group(config, i, obj, intents)
+            bar.update(len(intents))
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {
+                pool.submit(_synthesize_group, config, i, obj, intents): (i, obj)
+                for (i, obj), intents in groups.items()
+            }
+            for future in as_completed(futures):
+                key = futures[future]
+                results[key] = future.result()
+                bar.update(len(groups[key]))
+    bar.close()
+    episodes: list[Episode] = []
+    failures: list[str] = []
+    for key in groups:
+        for item in results[key]:
+            (failures if isinstance(item, str) else episodes).append(item)
+    return episodes, failures
