@@ -244,6 +244,8 @@ def _radii(vertices: np.ndarray, weights: np.ndarray, keypoints: np.ndarray) -> 
     owner = np.argmax(weights, axis=1)
     radii = np.empty(len(SEGMENTS))
     for i, (_, s, e) in enumerate(SEGMENTS):
+        if i % 4 == 0:
+            continue  # metacarpals: set below
         a, b = keypoints[s], keypoints[e]
         axis = b - a
         length = np.linalg.norm(axis)
@@ -256,7 +258,11 @@ def _radii(vertices: np.ndarray, weights: np.ndarray, keypoints: np.ndarray) -> 
         along = (pts - a) @ axis / length**2
         perp = np.linalg.norm(pts - a - np.outer(along, axis), axis=1)
         radii[i] = _RADIUS_FRACTION * np.median(perp)
-    return np.clip(radii, *_RADIUS_RANGE)
+    radii = np.clip(radii, *_RADIUS_RANGE)
+    # The palm is one blob skinned to the root, so a metacarpal's own radius
+    # is ill-defined: it takes its finger's proximal radius.
+    radii[0::4] = radii[1::4]
+    return radii
 
 
 def _template(path: str) -> np.ndarray:
