@@ -52,6 +52,51 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_synthesize(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from grab_suite.data.episode import write_episode_dir
+    from grab_suite.data.synthetic import SyntheticConfig, synthesize_episodes
+
+    config = SyntheticConfig(seed=args.seed, n_subjects=args.subjects)
+    if args.objects:
+        config = dataclasses.replace(config, objects=tuple(args.objects))
+    if args.intents:
+        config = dataclasses.replace(config, intents=tuple(args.intents))
+    episodes, failures = synthesize_episodes(config, workers=args.workers)
+    report = {
+        "generator": "grab_suite.data.synthetic",
+        "config": dataclasses.asdict(config),
+        "n_failed": len(failures),
+        "failed": failures,
+        "data": "synthetic",
+    }
+    path = write_episode_dir(args.out, episodes, report=report)
+    print(f"{len(episodes)} synthetic episodes ({len(failures)} failed) -> {path}")
+    return 0
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from grab_suite.data.grab import convert_grab
+
+    report = convert_grab(
+        args.grab_dir,
+        args.mano_dir,
+        args.out,
+        objects=args.objects,
+        intents=args.intents,
+        workers=args.workers,
+    )
+    rate = report["n_sequences"] / report["seconds"] if report["seconds"] else float("nan")
+    print(
+        f"{report['n_episodes']} episodes from {report['n_sequences']} sequences "
+        f"({report['n_skipped']} skipped, {rate:.2f} sequences/s) -> {args.out}"
+    )
+    for item in report["skipped"][:20]:
+        print(f"  skipped: {item['reason']}")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="grab-suite", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -60,6 +105,26 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("tasks", help="list the registered tasks as a table")
     p.add_argument("--tag", help="only tasks with this tag")
     p.set_defaults(fn=_cmd_tasks)
+
+    from grab_suite.data.episode import INTENTS, OBJECT_NAMES
+
+    p = sub.add_parser("synthesize", help="generate a synthetic episode set (deterministic)")
+    p.add_argument("--out", required=True, help="output folder (manifest + episodes)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--subjects", type=int, default=10)
+    p.add_argument("--objects", nargs="+", choices=OBJECT_NAMES)
+    p.add_argument("--intents", nargs="+", choices=INTENTS)
+    p.add_argument("--workers", type=int, default=1, help="processes")
+    p.set_defaults(fn=_cmd_synthesize)
+
+    p = sub.add_parser("convert", help="convert your GRAB download into episodes")
+    p.add_argument("--grab-dir", required=True, help="the GRAB folder (sequences + tools/)")
+    p.add_argument("--mano-dir", required=True, help="folder with MANO_RIGHT.pkl")
+    p.add_argument("--out", required=True)
+    p.add_argument("--objects", nargs="+", choices=OBJECT_NAMES)
+    p.add_argument("--intents", nargs="+", choices=INTENTS)
+    p.add_argument("--workers", type=int, default=1, help="processes")
+    p.set_defaults(fn=_cmd_convert)
 
     p = sub.add_parser("bench", help="env.step versus raw mj_step throughput, as a ratio")
     p.add_argument("--domain", default="cube_medium")
