@@ -59,7 +59,7 @@ def step_throughput(
         environment_kwargs={"time_limit": float("inf")},
     )
     env.reset()
-    action = np.asarray(env.task.grasp.joint_torques, dtype=np.float64)
+    action = np.asarray(env.task.initial_joint_forces, dtype=np.float64)
     substeps = round(env.control_timestep() / env.physics.timestep())
     model, data = env.physics.model.ptr, env.physics.data.ptr
     start = mujoco.MjData(model)

@@ -1,10 +1,10 @@
 """The main job on the embedded data, as far as the suite goes today.
 
-Today (foundation issue) the grasps are the stand-in grasps of
-``grab_suite.tasks.stand_in_grasp`` and the policy is the constant-force
-baseline: each episode holds the stand-in's initial joint forces. The study
-records how long each object's grasp holds, writes ``results.json``, a
-markdown report and a histogram. Later issues extend it with the slip
+Today (data issue) the episodes are the embedded synthetic set replayed along
+their wrist trajectories, before transfer, and the policy is the
+constant-force baseline: each episode holds its initial joint forces. The
+study records how long each grasp holds, writes ``results.json``, a markdown
+report and a histogram. Later issues extend it with the slip
 characterisation, the GRAB-driven baseline, training and evaluation.
 """
 
@@ -31,7 +31,7 @@ log = logging.getLogger(__name__)
 @dataclasses.dataclass(frozen=True)
 class EpisodeRecord:
     domain: str
-    seed: int
+    episode_id: str
     stable_duration_s: float
     relative_duration: float
     held_to_end: bool
@@ -71,22 +71,22 @@ def run_constant_force_baseline(
     )
     for domain in domains:
         env = suite.load(domain, "stabilize_constant_noslip", task_kwargs={"random": seed})
-        limit = suite.EPISODE_TIME_LIMIT
-        for episode in range(episodes_per_domain):
+        for _ in range(episodes_per_domain):
             timestep = env.reset()
-            action = env.task.grasp.joint_torques
+            episode = env.task.episode
+            action = env.task.initial_joint_forces
             forces = []
             while not timestep.last():
                 timestep = env.step(action)
                 forces.append(float(timestep.observation["hand_object_force"][0]))
             held = bool(timestep.discount > 0)
-            duration = min(float(env.physics.data.time), limit)
+            duration = min(float(env.physics.data.time), episode.duration_s)
             records.append(
                 EpisodeRecord(
                     domain=domain,
-                    seed=seed * 1000 + episode,
+                    episode_id=episode.id,
                     stable_duration_s=duration,
-                    relative_duration=duration / limit,
+                    relative_duration=duration / episode.duration_s,
                     held_to_end=held,
                     mean_grip_force_N=float(np.mean(forces)) if forces else 0.0,
                 )
@@ -107,7 +107,7 @@ def _plot(records: Sequence[EpisodeRecord], path: str) -> None:
     axes[0].hist([r.stable_duration_s for r in records], bins=20, color="#4c72b0")
     axes[0].set_xlabel("stable duration (s)")
     axes[0].set_ylabel("episodes")
-    axes[0].set_title("Constant-force stand-in grasps")
+    axes[0].set_title("Constant-force baseline (synthetic, before transfer)")
     domains = sorted({r.domain for r in records})
     means = [np.mean([r.stable_duration_s for r in records if r.domain == d]) for d in domains]
     axes[1].barh(domains, means, color="#55a868")
@@ -138,7 +138,7 @@ def run_experiment(
         "mean_relative_duration": float(relative.mean()),
         "std_relative_duration": float(relative.std()),
         "fraction_held_to_end": float(np.mean([r.held_to_end for r in records])),
-        "data": "stand-in grasps (synthetic; no GRAB data), still wrist",
+        "data": "embedded synthetic episodes (no GRAB data), before transfer",
     }
     write_json_atomic(
         os.path.join(out_dir, "results.json"),
@@ -148,9 +148,11 @@ def run_experiment(
     lines = [
         "# grab_suite experiment report",
         "",
-        "Stage reached: foundation. Grasps are **stand-in grasps** (object under the palm,",
-        "fingers closed onto it by MuJoCo distance queries, wrist still), not human data.",
-        "The policy holds each grasp's initial joint forces (the constant-force baseline).",
+        "Stage reached: data. Episodes are the embedded **synthetic** set (no GRAB data),",
+        "replayed along their wrist trajectories. They have not been through transfer",
+        "(pose adaptation, force closure, balancing) yet: hovering and penetrating",
+        "fingers are as injected, and the joint forces are a light stand-in grip.",
+        "The policy holds each episode's initial joint forces (the constant-force baseline).",
         "",
         f"- episodes: {summary['n_episodes']}",
         f"- mean stable duration: {summary['mean_stable_duration_s']:.3f} s",

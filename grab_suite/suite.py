@@ -8,36 +8,37 @@ Domains are the 12 convex GRAB objects (``{cube,cylinder,sphere,pyramid}_
 Each domain has the four tasks of ``TASK_NAMES``. The ``_noslip`` variants
 drop the slip-prediction observables (which arrive with the observables
 issue; until then both variants observe the same values).
+
+Episodes come from the embedded synthetic set, or from a directory of
+converted GRAB episodes (``task_kwargs={'episodes': PATH}`` or the
+``GRAB_SUITE_EPISODES`` environment variable). A domain only uses the
+episodes of its object; ``all`` uses every object's.
 """
 
 from __future__ import annotations
 
 import functools
 import inspect
-from collections.abc import Callable, Mapping
+import os
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from dm_control import composer
 from dm_control.utils import containers
 
 from grab_suite import physics_defaults
+from grab_suite.data import Episode, load_episodes
 from grab_suite.entities import PROP_SIZES, make_prop
 from grab_suite.tasks import DEFAULT_CONTROL_TIMESTEP, make_task
 
 __all__ = [
     "ALL_TASKS",
     "DOMAINS",
-    "EPISODE_TIME_LIMIT",
     "TAGS",
     "TASK_NAMES",
     "load",
     "tasks_by_tag",
 ]
-
-# Episode length of the stand-in grasp (s): the median GRAB grasp segment is
-# of this order (thesis Sec. 4.2 reports durations of a few seconds); episodes
-# drawn from data (issue 3) end with their trajectory instead.
-EPISODE_TIME_LIMIT = 2.0
 
 OBJECT_DOMAINS: tuple[str, ...] = tuple(
     f"{shape}_{size}" for shape in PROP_SIZES for size in PROP_SIZES[shape]
@@ -60,21 +61,37 @@ def _build(
     slip: bool,
     *,
     random: Any = None,
+    split: str = "all",
+    episodes: str | os.PathLike[str] | Sequence[Episode] | None = None,
+    intents: Sequence[str] | None = None,
     control_timestep: float = DEFAULT_CONTROL_TIMESTEP,
     physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
     environment_kwargs: Mapping[str, Any] | None = None,
 ) -> composer.Environment:
     """The one place where a named task is wired (STYLE.md lesson 4)."""
     del slip  # Slip observables arrive with the observables issue.
-    names = OBJECT_DOMAINS if domain == "all" else (domain,)
-    props = [make_prop(name, params=physics_params) for name in names]
+    objects = list(OBJECT_DOMAINS) if domain == "all" else [domain]
+    if episodes is None or isinstance(episodes, (str, os.PathLike)):
+        chosen = load_episodes(episodes, split=split, objects=objects, intents=intents)
+    else:
+        chosen = [
+            e
+            for e in episodes
+            if e.object_name in objects and (intents is None or e.intent in intents)
+        ]
+    if not chosen:
+        raise ValueError(
+            f"no episodes for domain {domain!r} (split={split!r}, intents={intents!r})"
+        )
+    names = sorted({e.object_name for e in chosen})
     task = make_task(
-        props if len(props) > 1 else props[0],
+        {name: make_prop(name, params=physics_params) for name in names},
+        episodes=chosen,
         reward=reward,
         control_timestep=control_timestep,
         physics_params=physics_params,
     )
-    kwargs = {"time_limit": EPISODE_TIME_LIMIT, "strip_singleton_obs_buffer_dim": True}
+    kwargs: dict[str, Any] = {"strip_singleton_obs_buffer_dim": True}
     kwargs.update(environment_kwargs or {})
     return composer.Environment(task, random_state=random, **kwargs)
 
@@ -136,8 +153,10 @@ def load(
       domain_name: One of ``DOMAINS``.
       task_name: One of ``TASK_NAMES``.
       task_kwargs: Task options: ``random`` (seed or RandomState, as in
-        dm_control's suite), ``control_timestep`` (s) and ``physics_params``
-        (a :class:`~grab_suite.physics_defaults.PhysicsParameters`).
+        dm_control's suite), ``split`` (``all``/``train``/``test``),
+        ``episodes`` (a directory of episodes, or a list of ``Episode``),
+        ``intents`` (GRAB intents to keep), ``control_timestep`` (s) and
+        ``physics_params`` (a ``PhysicsParameters``).
       environment_kwargs: Passed on to ``composer.Environment``.
 
     Raises:

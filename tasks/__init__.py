@@ -1,27 +1,33 @@
 """Tasks of grab_suite (importable as ``grab_suite.tasks``).
 
-``make_task`` wires a prop into a :class:`GraspStability` task with a fresh
-arena and capsule hand; it is the one place the named suite tasks are built.
+``make_task`` wires props and episodes into a :class:`GraspStability` task
+with a fresh arena and one capsule hand per subject; it is the one place the
+named suite tasks are built.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 from grab_suite.tasks.grasp_stability import (
     DEFAULT_CONTROL_TIMESTEP,
+    DEFAULT_GRIP_FRACTION,
     REWARDS,
     GraspLoss,
     GraspStability,
     hand_object_normal_force,
+    solve_constraint_forces,
+    untransferred_joint_forces,
 )
-from grab_suite.tasks.stand_in_grasp import StandInGrasp, close_fingers
+from grab_suite.tasks.stand_in_grasp import StandInGrasp, close_fingers, stand_in_episode
 
 from grab_suite import physics_defaults
+from grab_suite.data import Episode
 from grab_suite.entities import CapsuleHand, GraspArena, HandSkeleton, Prop
 
 __all__ = [
     "DEFAULT_CONTROL_TIMESTEP",
+    "DEFAULT_GRIP_FRACTION",
     "REWARDS",
     "GraspLoss",
     "GraspStability",
@@ -29,33 +35,62 @@ __all__ = [
     "close_fingers",
     "hand_object_normal_force",
     "make_task",
+    "solve_constraint_forces",
+    "stand_in_episode",
+    "untransferred_joint_forces",
 ]
 
 
 def make_task(
-    prop: Prop | Sequence[Prop],
+    prop: Prop | Sequence[Prop] | Mapping[str, Prop],
     *,
+    episodes: Sequence[Episode] | None = None,
     reward: str = "constant",
     skeleton: HandSkeleton | None = None,
     control_timestep: float = DEFAULT_CONTROL_TIMESTEP,
     grasp_loss: GraspLoss | None = None,
     physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
 ) -> GraspStability:
-    """Builds a GraspStability task around any prop.
+    """Builds a GraspStability task around any prop(s).
 
     Args:
-      prop: The object to hold (a GRAB prop or a ``MeshProp``), or several
-        props of which each episode draws one.
+      prop: The object(s) to hold: a prop, a sequence of props, or a mapping
+        from object name to prop. Props are keyed by their MJCF model name,
+        which for the GRAB objects is the object name (``cube_medium``).
+      episodes: The episodes to draw from; each names its object and subject.
+        If None, one still-wrist stand-in episode per prop is made
+        (``stand_in_episode``), with ``skeleton``'s hand.
       reward: ``"constant"`` (Eq. 3.16) or ``"exponential"`` (Eq. 3.17).
-      skeleton: The hand's skeleton; the default adult hand if None.
+      skeleton: The hand for stand-in episodes; the default adult hand if None.
       control_timestep: Seconds per agent step.
       grasp_loss: Grasp-loss criterion; ``GraspLoss()`` if None.
       physics_params: Physics and contact parameters for the whole model.
     """
+    if isinstance(prop, Prop):
+        props = {prop.mjcf_model.model: prop}
+    elif isinstance(prop, Mapping):
+        props = dict(prop)
+    else:
+        props = {p.mjcf_model.model: p for p in prop}
+    if not props or not all(isinstance(p, Prop) for p in props.values()):
+        raise TypeError("prop must be a Prop, or a non-empty sequence or mapping of Props")
+    if episodes is None:
+        episodes = [stand_in_episode(p, skeleton) for p in props.values()]
+    episodes = list(episodes)
+    skeletons: dict[str, HandSkeleton] = {}
+    for episode in episodes:
+        known = skeletons.setdefault(episode.subject, episode.skeleton)
+        if known != episode.skeleton:
+            raise ValueError(
+                f"episode {episode.id!r}: subject {episode.subject!r} has two different "
+                f"skeletons in this episode set"
+            )
+    hands = {s: CapsuleHand(k, params=physics_params) for s, k in skeletons.items()}
     return GraspStability(
         GraspArena(params=physics_params),
-        CapsuleHand(skeleton, params=physics_params),
-        prop,
+        hands,
+        props,
+        episodes,
         reward=reward,
         control_timestep=control_timestep,
         grasp_loss=GraspLoss() if grasp_loss is None else grasp_loss,

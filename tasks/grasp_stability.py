@@ -1,43 +1,58 @@
-"""GraspStability: hold a grasped object with 20 joint forces.
+"""GraspStability: hold a grasped object with 20 joint forces along a human wrist path.
 
-The task receives its entities (arena, hand, prop) and wires them: the hand
-is a free entity welded to a mocap wrist target, and the prop is a free
-entity placed in the hand. At the start of each episode the grasp is set
-(finger angles, object pose, initial joint forces). The agent then commands
-the 20 motor torques.
+The task receives its entities and its episodes: an arena, one capsule hand
+per subject (keyed by the episode's ``subject``), one prop per object (keyed
+by ``object_name``), and the episodes to draw from. Each episode:
 
-Until the data and transfer issues land, the grasp is the stand-in of
-:mod:`grab_suite.tasks.stand_in_grasp` with a still wrist.
+* ``initialize_episode_mjcf`` draws an episode with the task's random state
+  and attaches that subject's hand and that object (the model is recompiled
+  when either changes);
+* ``initialize_episode`` sets the mocap wrist target and the hand on the
+  trajectory's first pose, the finger angles (corrected by transfer if the
+  episode has been transferred, else as retargeted), the object in the hand,
+  and the initial joint forces;
+* ``before_substep`` moves the mocap target along the smoothed trajectory
+  (thesis Sec. 3.8), resampled once per episode at the physics rate; the hand
+  follows through a weld (solref ``PhysicsParameters.weld_solref``).
+
+Episodes that have not been through transfer (issue 4) have no inferred
+forces yet: the fingers expected in contact then press with
+``DEFAULT_GRIP_FRACTION`` of their flexion motors' limits.
 
 Rewards (thesis Sec. 3.10.2):
   constant     R = 1 per control step (Eq. 3.16).
   exponential  R = exp(t) / (F_grasp + 1) (Eq. 3.17), t the episode time in s
                and F_grasp the total hand-object normal contact force in N.
 
-Grasp loss (:class:`GraspLoss`) ends an episode with discount 0.
+Termination: a lost grasp (:class:`GraspLoss`) ends the episode with discount
+0; the end of the trajectory truncates it with discount 1.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import mujoco
 import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 from dm_env import specs
-from grab_suite.tasks.stand_in_grasp import StandInGrasp, close_fingers
 
 from grab_suite import physics_defaults
+from grab_suite.data import Episode, episode_trajectory
 from grab_suite.entities import CapsuleHand, GraspArena, Prop
+from grab_suite.geometry import quat_to_mat
 
 __all__ = [
     "DEFAULT_CONTROL_TIMESTEP",
+    "DEFAULT_GRIP_FRACTION",
     "REWARDS",
     "GraspLoss",
     "GraspStability",
     "hand_object_normal_force",
+    "solve_constraint_forces",
+    "untransferred_joint_forces",
 ]
 
 # Control period in s. The human frictional grip response takes about 100 ms
@@ -45,22 +60,12 @@ __all__ = [
 # with 10 physics substeps of 1 ms (thesis Sec. 3.11).
 DEFAULT_CONTROL_TIMESTEP = 0.01
 
+# Joint forces of an episode without transfer: this fraction of each flexion
+# motor's limit on the fingers expected in contact (a light grip, about 5-15 N
+# at the fingertip for the default motor limits).
+DEFAULT_GRIP_FRACTION = 0.03
+
 REWARDS = ("constant", "exponential")
-
-# Stand-in wrist orientation (w, x, y, z): 180 deg about x, so the palm faces
-# up and gravity presses the object into it while the fingers close over it.
-STAND_IN_WRIST_QUAT = np.array([0.0, 1.0, 0.0, 0.0])
-
-# Stand-in object orientations in the wrist frame (w, x, y, z): a pyramid's
-# base and a cylinder's side face the palm (half turns about x).
-_STAND_IN_OBJECT_QUATS = {
-    "pyramid": np.array([0.0, 1.0, 0.0, 0.0]),
-    "cylinder": np.array([np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0]),
-}
-
-# Jitter of the object's initial position per episode (m, uniform per axis),
-# drawn from the task's random state, so that seeds give distinct episodes.
-_OBJECT_JITTER = 0.0005
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,10 +91,30 @@ class GraspLoss:
         )
 
 
+def solve_constraint_forces(physics: mjcf.Physics) -> None:
+    """Makes ``efc_force`` match the current contacts.
+
+    dm_control's ``Physics.step`` runs ``mj_step2`` then ``mj_step1``: after a
+    step, ``data.contact`` holds the new state's contacts while ``efc_force``
+    still holds the previous solve, so ``mj_contactForce`` would read stale,
+    mismatched forces. This runs the rest of the forward pass on the current
+    state (actuation, acceleration, constraint solve). It does not touch
+    ``qacc_warmstart``, so the next step is unchanged.
+    """
+    m, d = physics.model.ptr, physics.data.ptr
+    mujoco.mj_fwdActuation(m, d)
+    mujoco.mj_fwdAcceleration(m, d)
+    mujoco.mj_fwdConstraint(m, d)
+
+
 def hand_object_normal_force(
     physics: mjcf.Physics, hand_geom_ids: np.ndarray, object_geom_id: int
 ) -> float:
-    """Total normal force (N) of all hand-object contacts, from ``mj_contactForce``."""
+    """Total normal force (N) of all hand-object contacts, from ``mj_contactForce``.
+
+    Reads the constraint forces as they are; call ``solve_constraint_forces``
+    first after a dm_control step.
+    """
     total = 0.0
     wrench = np.zeros(6)
     contacts = physics.data.contact
@@ -103,11 +128,34 @@ def hand_object_normal_force(
     return total
 
 
+def untransferred_joint_forces(
+    episode: Episode, force_limits: np.ndarray, fraction: float = DEFAULT_GRIP_FRACTION
+) -> np.ndarray:
+    """Joint forces for an episode without transfer: a light grip on its contact fingers."""
+    torques = np.zeros(20)
+    for f, in_contact in enumerate(episode.fingers_in_contact):
+        if in_contact:
+            flexion = np.arange(4 * f + 1, 4 * f + 4)
+            torques[flexion] = fraction * force_limits[flexion]
+    return torques
+
+
 def _relative_pose(physics: mjcf.Physics, wrist, obj) -> tuple[np.ndarray, np.ndarray]:
     """Object position and rotation matrix in the wrist frame."""
     w, o = physics.bind(wrist), physics.bind(obj)
     rw = w.xmat.reshape(3, 3)
     return rw.T @ (o.xpos - w.xpos), rw.T @ o.xmat.reshape(3, 3)
+
+
+@dataclasses.dataclass(frozen=True)
+class _EpisodePlan:
+    """What an episode needs at run time, computed once per episode id."""
+
+    qpos: np.ndarray
+    joint_forces: np.ndarray
+    wrist_pos: np.ndarray  # (N, 3) at the physics rate
+    wrist_quat: np.ndarray  # (N, 4)
+    duration: float
 
 
 class GraspStability(composer.Task):
@@ -116,30 +164,26 @@ class GraspStability(composer.Task):
     def __init__(
         self,
         arena: GraspArena,
-        hand: CapsuleHand,
-        prop: Prop | Sequence[Prop],
+        hands: Mapping[str, CapsuleHand],
+        props: Mapping[str, Prop],
+        episodes: Sequence[Episode],
         *,
         reward: str = "constant",
         control_timestep: float = DEFAULT_CONTROL_TIMESTEP,
         grasp_loss: GraspLoss = GraspLoss(),
-        wrist_position: Sequence[float] | None = None,
         physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
     ) -> None:
         """Wires the entities into a task.
 
         Args:
           arena: The world; its physics options are kept.
-          hand: The capsule hand, added as a free entity and welded to a mocap
-            wrist target.
-          prop: The object to hold, added as a free entity; or several props,
-            one drawn per episode with the task's random state (the model is
-            then recompiled when the prop changes).
+          hands: A capsule hand per subject (``Episode.subject``).
+          props: A prop per object (``Episode.object_name``).
+          episodes: The episodes to draw from (at least one).
           reward: One of ``REWARDS``.
           control_timestep: Seconds per agent step; a multiple of the physics
             timestep.
           grasp_loss: The grasp-loss criterion that terminates episodes.
-          wrist_position: World position of the (still) wrist; the arena's
-            workspace centre if None.
           physics_params: Contact parameters applied to the whole model.
         """
         if reward not in REWARDS:
@@ -150,32 +194,37 @@ class GraspStability(composer.Task):
                 f"control_timestep {control_timestep!r} must be a positive multiple of the "
                 f"physics timestep {physics_params.timestep!r}"
             )
-        props = [prop] if isinstance(prop, Prop) else list(prop)
-        if not props or not all(isinstance(p, Prop) for p in props):
-            raise TypeError("prop must be a Prop or a non-empty sequence of Props")
-        self._arena, self._hand = arena, hand
-        self._props = props
-        self._prop = props[0]
+        episodes = list(episodes)
+        if not episodes:
+            raise ValueError("GraspStability needs at least one episode")
+        for episode in episodes:
+            if episode.subject not in hands:
+                raise ValueError(f"episode {episode.id!r}: no hand for subject {episode.subject!r}")
+            if episode.object_name not in props:
+                raise ValueError(
+                    f"episode {episode.id!r}: no prop for object {episode.object_name!r}"
+                )
+        self._arena = arena
+        self._hands = dict(hands)
+        self._props = dict(props)
+        self._episodes = episodes
         self._reward = reward
         self._grasp_loss = grasp_loss
-        self._wrist_position = (
-            arena.workspace_centre if wrist_position is None else np.asarray(wrist_position)
-        )
-        arena.add_free_entity(hand)
+        self._params = physics_params
+        self._plans: dict[str, _EpisodePlan] = {}
+
+        self._episode = episodes[0]
+        self._hand = self._hands[self._episode.subject]
+        self._prop = self._props[self._episode.object_name]
+        arena.add_free_entity(self._hand)
         arena.add_free_entity(self._prop)
-        self._wrist_target = arena.mjcf_model.worldbody.add(
-            "body",
-            name="wrist_target",
-            mocap=True,
-            pos=self._wrist_position,
-            quat=STAND_IN_WRIST_QUAT,
-        )
+        self._wrist_target = arena.mjcf_model.worldbody.add("body", name="wrist_target", mocap=True)
         self._wrist_target.add("site", name="wrist_target", size=[0.003], rgba=[1, 1, 0, 0.5])
-        arena.mjcf_model.equality.add(
+        self._weld = arena.mjcf_model.equality.add(
             "weld",
             name="wrist_weld",
             body1=self._wrist_target,
-            body2=hand.root_body,
+            body2=self._hand.root_body,
             relpose=[0, 0, 0, 1, 0, 0, 0],
             solref=physics_params.weld_solref,
         )
@@ -184,15 +233,17 @@ class GraspStability(composer.Task):
             control_timestep=control_timestep, physics_timestep=physics_params.timestep
         )
 
-        self._grasps: dict[int, StandInGrasp] = {}
         self._initial_rel_pos = np.zeros(3)
         self._initial_rel_mat = np.eye(3)
         self._lost = False
+        self._step_index = 0
         self._hand_geom_ids = np.zeros(0, dtype=int)
         self._object_geom_id = -1
+        self._force_cache = (float("nan"), 0.0)
 
-        for obs in hand.observables.as_dict().values():
-            obs.enabled = True
+        for hand in self._hands.values():
+            for obs in hand.observables.as_dict().values():
+                obs.enabled = True
         self._task_observables = {
             "object_position_in_wrist": observable.Generic(self._object_position_in_wrist),
             "hand_object_force": observable.Generic(
@@ -201,6 +252,8 @@ class GraspStability(composer.Task):
         }
         for obs in self._task_observables.values():
             obs.enabled = True
+            # Once per control step, at its end, not after every substep.
+            obs.update_interval = round(n_sub)
 
     # -- Properties ---------------------------------------------------------
 
@@ -210,24 +263,31 @@ class GraspStability(composer.Task):
 
     @property
     def hand(self) -> CapsuleHand:
+        """The hand of the current episode's subject."""
         return self._hand
 
     @property
     def prop(self) -> Prop:
+        """The current episode's object."""
         return self._prop
+
+    @property
+    def episode(self) -> Episode:
+        """The current episode."""
+        return self._episode
+
+    @property
+    def episodes(self) -> tuple[Episode, ...]:
+        return tuple(self._episodes)
+
+    @property
+    def initial_joint_forces(self) -> np.ndarray:
+        """The current episode's initial joint forces (the constant-force baseline)."""
+        return self._plan(self._episode).joint_forces.copy()
 
     @property
     def task_observables(self) -> dict[str, observable.Observable]:
         return self._task_observables
-
-    @property
-    def props(self) -> tuple[Prop, ...]:
-        return tuple(self._props)
-
-    @property
-    def grasp(self) -> StandInGrasp | None:
-        """The grasp of the current prop (computed when first compiled)."""
-        return self._grasps.get(id(self._prop))
 
     # -- Observables --------------------------------------------------------
 
@@ -236,58 +296,87 @@ class GraspStability(composer.Task):
         return _relative_pose(physics, self._hand.root_body, self._prop.body)[0]
 
     def _normal_force(self, physics: mjcf.Physics) -> float:
-        return hand_object_normal_force(physics, self._hand_geom_ids, self._object_geom_id)
+        # Solved once per physics state (keyed on time), then cached.
+        time = float(physics.data.time)
+        if self._force_cache[0] != time:
+            solve_constraint_forces(physics)
+            force = hand_object_normal_force(physics, self._hand_geom_ids, self._object_geom_id)
+            self._force_cache = (time, force)
+        return self._force_cache[1]
 
     # -- Episode hooks ------------------------------------------------------
 
+    def _plan(self, episode: Episode) -> _EpisodePlan:
+        plan = self._plans.get(episode.id)
+        if plan is None:
+            trajectory = episode_trajectory(episode)
+            samples = trajectory.resample(self._params.timestep)
+            hand = self._hands[episode.subject]
+            forces = (
+                episode.initial_joint_forces
+                if episode.initial_joint_forces is not None
+                else untransferred_joint_forces(episode, hand.force_limits)
+            )
+            qpos = (
+                episode.corrected_qpos
+                if episode.corrected_qpos is not None
+                else (episode.initial_qpos)
+            )
+            plan = _EpisodePlan(
+                qpos=np.array(qpos),
+                joint_forces=np.clip(forces, -hand.force_limits, hand.force_limits),
+                wrist_pos=samples["position"],
+                wrist_quat=samples["quaternion"],
+                duration=float(samples["time"][-1]),
+            )
+            self._plans[episode.id] = plan
+        return plan
+
     def initialize_episode_mjcf(self, random_state: np.random.RandomState) -> None:
-        if len(self._props) == 1:
-            return
-        new = self._props[random_state.randint(len(self._props))]
-        if new is not self._prop:
+        episode = self._episodes[random_state.randint(len(self._episodes))]
+        hand = self._hands[episode.subject]
+        prop = self._props[episode.object_name]
+        if hand is not self._hand:
+            self._hand.detach()
+            self._arena.add_free_entity(hand)
+            self._weld.body2 = hand.root_body
+            self._hand = hand
+        if prop is not self._prop:
             self._prop.detach()
-            self._arena.add_free_entity(new)
-            self._prop = new
+            self._arena.add_free_entity(prop)
+            self._prop = prop
+        self._episode = episode
 
     def after_compile(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         self._hand_geom_ids = np.array(
             [physics.bind(g).element_id for g in (self._hand.palm_geom, *self._hand.segment_geoms)]
         )
         self._object_geom_id = int(physics.bind(self._prop.geom).element_id)
-        if id(self._prop) not in self._grasps:
-            self._grasps[id(self._prop)] = close_fingers(
-                physics,
-                self._hand,
-                self._prop,
-                object_quat=_STAND_IN_OBJECT_QUATS.get(self._prop.shape),
-            )
+        self._force_cache = (float("nan"), 0.0)
 
     def initialize_episode(
         self, physics: mjcf.Physics, random_state: np.random.RandomState
     ) -> None:
-        grasp = self._grasps[id(self._prop)]
-        wrist = self._wrist_position
-        physics.bind(self._wrist_target).mocap_pos = wrist
-        quat = STAND_IN_WRIST_QUAT
-        physics.bind(self._wrist_target).mocap_quat = quat
-        self._hand.set_pose(physics, position=wrist, quaternion=quat)
-        physics.bind(self._hand.joints).qpos = grasp.qpos
-        jitter = random_state.uniform(-_OBJECT_JITTER, _OBJECT_JITTER, size=3)
-        rot = np.zeros(9)
-        mujoco.mju_quat2Mat(rot, quat)
+        episode, plan = self._episode, self._plan(self._episode)
+        position, quat = plan.wrist_pos[0], plan.wrist_quat[0]
+        target = physics.bind(self._wrist_target)
+        target.mocap_pos, target.mocap_quat = position, quat
+        self._hand.set_pose(physics, position=position, quaternion=quat)
+        physics.bind(self._hand.joints).qpos = plan.qpos
         obj_quat = np.zeros(4)
-        mujoco.mju_mulQuat(obj_quat, quat, grasp.object_quat)
+        mujoco.mju_mulQuat(obj_quat, quat, episode.object_quat)
         self._prop.set_pose(
             physics,
-            position=wrist + rot.reshape(3, 3) @ grasp.object_pos + jitter,
+            position=position + quat_to_mat(quat) @ episode.object_pos,
             quaternion=obj_quat,
         )
-        physics.bind(self._hand.actuators).ctrl = grasp.joint_torques
+        physics.bind(self._hand.actuators).ctrl = plan.joint_forces
         physics.forward()
         self._initial_rel_pos, self._initial_rel_mat = _relative_pose(
             physics, self._hand.root_body, self._prop.body
         )
         self._lost = False
+        self._step_index = 0
 
     def action_spec(self, physics: mjcf.Physics) -> specs.BoundedArray:
         limits = physics.bind(self._hand.actuators).ctrlrange
@@ -313,6 +402,16 @@ class GraspStability(composer.Task):
             raise ValueError(f"action has non-finite joint forces for {names}: {action[bad]}")
         physics.bind(self._hand.actuators).ctrl = action
 
+    def before_substep(
+        self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState
+    ) -> None:
+        # The mocap target takes the trajectory's pose at the end of this substep.
+        plan = self._plan(self._episode)
+        self._step_index = min(self._step_index + 1, len(plan.wrist_pos) - 1)
+        target = physics.bind(self._wrist_target)
+        target.mocap_pos = plan.wrist_pos[self._step_index]
+        target.mocap_quat = plan.wrist_quat[self._step_index]
+
     def after_step(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         pos, mat = _relative_pose(physics, self._hand.root_body, self._prop.body)
         displacement = float(np.linalg.norm(pos - self._initial_rel_pos))
@@ -326,7 +425,10 @@ class GraspStability(composer.Task):
         return float(np.exp(physics.data.time) / (self._normal_force(physics) + 1.0))  # Eq. 3.17
 
     def should_terminate_episode(self, physics: mjcf.Physics) -> bool:
-        return self._lost
+        return self._lost or self._trajectory_done(physics)
 
     def get_discount(self, physics: mjcf.Physics) -> float:
         return 0.0 if self._lost else 1.0
+
+    def _trajectory_done(self, physics: mjcf.Physics) -> bool:
+        return physics.data.time >= self._plan(self._episode).duration - 1e-9

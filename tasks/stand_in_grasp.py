@@ -1,9 +1,10 @@
-"""A stand-in grasp: the object under the palm, fingers closed onto it.
+"""Stand-in grasps: a grasp made in code around any prop, with a still wrist.
 
-Until episodes come from human data (grab_suite.data, issue 3) and are made
-to stand by the transfer pipeline (issue 4), a task grasps its prop this way:
+For a prop that has no recorded or synthetic episodes (a user's own mesh),
+``stand_in_episode`` makes one:
 
-1. The grasp is computed in the wrist frame; the task holds the wrist still.
+1. The hand is held still with the palm facing up (``STAND_IN_WRIST_QUAT``);
+   the grasp is computed in the wrist frame.
 2. The object is raised under the palm until it touches it with a contact
    distance of ``-penetration`` (MuJoCo's ``mj_geomDistance``).
 3. Each finger moves its three flexion joints together, in proportion to
@@ -25,16 +26,28 @@ import dataclasses
 import numpy as np
 from dm_control import mjcf
 
-from grab_suite.entities import FINGERS, CapsuleHand, Prop
+from grab_suite.data import Episode
+from grab_suite.entities import FINGERS, CapsuleHand, GraspArena, HandSkeleton, Prop
 from grab_suite.geometry import min_geom_distance
 
-__all__ = ["StandInGrasp", "close_fingers"]
+__all__ = ["STAND_IN_WRIST_QUAT", "StandInGrasp", "close_fingers", "stand_in_episode"]
 
 # Contact distance aimed at for palm and finger contacts (m). 0.5 mm is half
 # the solimp width of 1 mm (thesis Sec. 3.11), inside the impedance ramp.
 DEFAULT_PENETRATION = 0.0005
 # Fraction of each flexion motor's limit pressed by a finger in contact.
 DEFAULT_GRIP_FRACTION = 0.03
+# Wrist orientation (w, x, y, z): 180 deg about x, so the palm faces up and
+# gravity presses the object into it while the fingers close over it.
+STAND_IN_WRIST_QUAT = np.array([0.0, 1.0, 0.0, 0.0])
+# Where the still wrist is (m, world frame).
+STAND_IN_WRIST_POSITION = np.array([0.0, 0.0, 0.3])
+# Object orientations in the wrist frame (w, x, y, z): a pyramid's base and a
+# cylinder's side face the palm.
+_OBJECT_QUATS = {
+    "pyramid": np.array([0.0, 1.0, 0.0, 0.0]),
+    "cylinder": np.array([np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0]),
+}
 _SCAN_STEPS = 50
 _BISECTIONS = 20
 
@@ -69,8 +82,8 @@ def close_fingers(
 ) -> StandInGrasp:
     """Computes a stand-in grasp of ``prop`` on a compiled model.
 
-    The hand's free joint and the prop's free joint are moved; callers reset
-    the state afterwards (composer's ``initialize_episode`` does).
+    The hand's and the prop's free joints are moved; callers reset the state
+    afterwards.
     """
     object_quat = np.array([1.0, 0, 0, 0]) if object_quat is None else np.asarray(object_quat)
     hand.set_pose(physics, position=np.zeros(3), quaternion=np.array([1.0, 0, 0, 0]))
@@ -154,4 +167,48 @@ def close_fingers(
         object_quat=np.asarray(object_quat, dtype=float),
         joint_torques=torques,
         fingers_in_contact=tuple(in_contact),
+    )
+
+
+def stand_in_episode(
+    prop: Prop,
+    skeleton: HandSkeleton | None = None,
+    *,
+    duration: float = 2.0,
+    frame_rate: float = 120.0,
+) -> Episode:
+    """A still-wrist episode holding ``prop`` with a stand-in grasp.
+
+    The prop is attached to a temporary model for the search and detached
+    again, so it can then go into a task.
+    """
+    skeleton = HandSkeleton.default() if skeleton is None else skeleton
+    arena = GraspArena()
+    hand = CapsuleHand(skeleton)
+    arena.add_free_entity(hand)
+    arena.add_free_entity(prop)
+    try:
+        physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+        grasp = close_fingers(physics, hand, prop, object_quat=_OBJECT_QUATS.get(prop.shape))
+    finally:
+        prop.detach()
+    n = round(duration * frame_rate) + 1
+    name = prop.mjcf_model.model
+    return Episode(
+        id=f"stand_in_{name}",
+        subject=skeleton.name,
+        object_name=name,
+        intent="hold",
+        source="stand_in",
+        frame_rate=frame_rate,
+        skeleton=skeleton,
+        initial_qpos=grasp.qpos,
+        object_pos=grasp.object_pos,
+        object_quat=grasp.object_quat,
+        wrist_pos=np.tile(STAND_IN_WRIST_POSITION, (n, 1)),
+        wrist_quat=np.tile(STAND_IN_WRIST_QUAT, (n, 1)),
+        fingers_in_contact=np.array([f in grasp.fingers_in_contact for f in FINGERS]),
+        corrected_qpos=grasp.qpos,
+        initial_joint_forces=grasp.joint_torques,
+        metadata={"grasp": "stand-in: object under an upturned palm, fingers closed onto it"},
     )

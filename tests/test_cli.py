@@ -37,7 +37,7 @@ def test_experiment_writes_report(tmp_path, capsys):
     assert results["summary"]["n_episodes"] == 12
     assert all(0.0 <= r["relative_duration"] <= 1.0 for r in results["records"])
     assert (out / "durations.png").stat().st_size > 1000
-    assert "stand-in" in (out / "report.md").read_text()
+    assert "synthetic" in (out / "report.md").read_text()
 
 
 def test_bench_prints_ratio(capsys):

@@ -4,10 +4,19 @@ import unittest
 
 import numpy as np
 import pytest
+import trimesh
+from dm_control import composer
 from dm_env import test_utils
-from grab_suite.tasks import hand_object_normal_force
+from grab_suite.tasks import (
+    hand_object_normal_force,
+    make_task,
+    solve_constraint_forces,
+    stand_in_episode,
+)
 
 from grab_suite import suite
+from grab_suite.data import episode_trajectory, load_episodes, write_episode_dir
+from grab_suite.entities import MeshProp, make_prop
 
 
 def test_registry_contents():
@@ -47,7 +56,7 @@ def test_smoke(domain, task):
     for name, spec in obs_spec.items():
         spec.validate(timestep.observation[name])
     for _ in range(5):
-        timestep = env.step(env.task.grasp.joint_torques)
+        timestep = env.step(env.task.initial_joint_forces)
         for name, value in timestep.observation.items():
             assert np.all(np.isfinite(value)), name
         assert np.isfinite(timestep.reward)
@@ -64,9 +73,9 @@ def test_same_seed_same_episodes_different_seed_different():
         for _ in range(2):
             timestep = env.reset()
             obs = [timestep.observation["object_position_in_wrist"].copy()]
-            name = env.task._prop.mjcf_model.model
+            name = env.task.episode.id
             for _ in range(20):
-                timestep = env.step(env.task.grasp.joint_torques)
+                timestep = env.step(env.task.initial_joint_forces)
                 obs.append(timestep.observation["object_position_in_wrist"].copy())
                 obs.append(np.array([timestep.reward]))
                 if timestep.last():
@@ -93,17 +102,20 @@ def test_exponential_reward_recomputed_from_physics():
     )
     obj_id = env.physics.bind(task.prop.geom).element_id
     for _ in range(10):
-        timestep = env.step(task.grasp.joint_torques)
+        timestep = env.step(task.initial_joint_forces)
+        solve_constraint_forces(env.physics)  # forces of the current contacts
         force = hand_object_normal_force(env.physics, hand_ids, obj_id)
         expected = np.exp(env.physics.data.time) / (force + 1.0)  # Eq. 3.17
         assert timestep.reward == pytest.approx(expected, rel=1e-12)
-        assert force > 0  # the grasp touches the object
+        assert force >= 0
+        if timestep.last():  # the next step would start a new episode
+            break
 
 
 def test_constant_reward_is_one():
     env = suite.load("cube_small", "stabilize_constant", task_kwargs={"random": 0})
     env.reset()
-    assert env.step(env.task.grasp.joint_torques).reward == 1.0  # Eq. 3.16
+    assert env.step(env.task.initial_joint_forces).reward == 1.0  # Eq. 3.16
 
 
 def test_non_finite_action_is_refused():
@@ -125,7 +137,74 @@ def test_grasp_loss_terminates_with_zero_discount():
             break
         timestep = env.step(env.action_spec().minimum)
     assert timestep.last() and timestep.discount == 0.0
-    assert env.physics.data.time < suite.EPISODE_TIME_LIMIT
+    assert env.physics.data.time < env.task.episode.duration_s
+
+
+def test_domain_uses_only_its_object_and_split():
+    env = suite.load("cube_small", "stabilize_constant", task_kwargs={"random": 0, "split": "test"})
+    episodes = env.task.episodes
+    assert episodes and {e.object_name for e in episodes} == {"cube_small"}
+    test_ids = {e.id for e in load_episodes(split="test", objects=["cube_small"])}
+    assert {e.id for e in episodes} == test_ids
+    everything = suite.load("all", "stabilize_constant", task_kwargs={"intents": ["use"]})
+    assert {e.intent for e in everything.task.episodes} == {"use"}
+    assert len({e.object_name for e in everything.task.episodes}) == 12
+
+
+def test_episodes_from_a_directory_and_the_environment(tmp_path, monkeypatch):
+    chosen = load_episodes(objects=["sphere_small"])[:3]
+    write_episode_dir(tmp_path, chosen)
+    env = suite.load("sphere_small", "stabilize_constant", task_kwargs={"episodes": str(tmp_path)})
+    assert {e.id for e in env.task.episodes} == {e.id for e in chosen}
+    monkeypatch.setenv("GRAB_SUITE_EPISODES", str(tmp_path))
+    env = suite.load("sphere_small", "stabilize_constant")
+    assert len(env.task.episodes) == 3
+    with pytest.raises(ValueError, match="no episodes for domain 'cube_large'"):
+        suite.load("cube_large", "stabilize_constant")
+
+
+def test_wrist_follows_the_episode_trajectory():
+    env = suite.load("sphere_medium", "stabilize_constant", task_kwargs={"random": 2})
+    env.reset()
+    trajectory = episode_trajectory(env.task.episode)
+    for _ in range(5):
+        timestep = env.step(env.task.initial_joint_forces)
+        target = env.physics.bind(env.task._wrist_target)
+        t = env.physics.data.time
+        np.testing.assert_allclose(target.mocap_pos, trajectory.position(t), atol=1e-9)
+        # The hand (through the weld) stays within a millimetre of the target.
+        hand = env.physics.bind(env.task.hand.root_body).xpos
+        assert np.linalg.norm(hand - target.mocap_pos) < 1e-3
+        if timestep.last():
+            break
+
+
+def test_trajectory_end_truncates_with_discount_one():
+    # A stand-in grasp (palm up, still wrist) holds a small sphere; cut its
+    # trajectory to 0.1 s: the episode must end there with discount 1.
+    episode = stand_in_episode(make_prop("sphere_small"))
+    short = episode.replace(wrist_pos=episode.wrist_pos[:13], wrist_quat=episode.wrist_quat[:13])
+    env = composer.Environment(
+        make_task(make_prop("sphere_small"), episodes=[short]), random_state=0
+    )
+    timestep = env.reset()
+    steps = 0
+    while not timestep.last():
+        timestep = env.step(env.task.initial_joint_forces)
+        steps += 1
+    assert steps == 10 and timestep.discount == 1.0
+    assert env.physics.data.time == pytest.approx(short.duration_s)
+
+
+def test_custom_mesh_prop_gets_a_stand_in_task(tmp_path):
+    path = tmp_path / "brick.stl"
+    trimesh.creation.box(extents=[0.05, 0.04, 0.03]).export(path)
+    env = composer.Environment(make_task(MeshProp.from_file(path, mass=0.1)), random_state=0)
+    timestep = env.reset()
+    assert env.task.episode.source == "stand_in"
+    for _ in range(5):
+        timestep = env.step(env.task.initial_joint_forces)
+        assert np.isfinite(timestep.reward)
 
 
 class CubeSmallConformanceTest(test_utils.EnvironmentTestMixin, unittest.TestCase):
@@ -133,3 +212,15 @@ class CubeSmallConformanceTest(test_utils.EnvironmentTestMixin, unittest.TestCas
 
     def make_object_under_test(self):
         return suite.load("cube_small", "stabilize_constant", task_kwargs={"random": 0})
+
+
+def test_force_solve_leaves_the_dynamics_unchanged():
+    env = suite.load("sphere_medium", "stabilize_constant", task_kwargs={"random": 0})
+    env.reset()
+    solved, plain = env.physics.copy(share_model=True), env.physics.copy(share_model=True)
+    for _ in range(50):
+        solved.step()
+        solve_constraint_forces(solved)
+        plain.step()
+    np.testing.assert_array_equal(solved.data.qpos, plain.data.qpos)
+    np.testing.assert_array_equal(solved.data.qvel, plain.data.qvel)

@@ -52,7 +52,9 @@ MANIFEST = "manifest.json"
 EPISODES_ENV_VAR = "GRAB_SUITE_EPISODES"
 # The four GRAB intents (thesis Sec. 3.3): "use", "pass", "lift", "off-hand pass".
 INTENTS: tuple[str, ...] = ("lift", "pass", "offhand", "use")
-SOURCES: tuple[str, ...] = ("grab", "synthetic")
+# "stand_in": grasps made in code around a user's own prop (no recorded
+# data); their object may be any prop, not only a GRAB object.
+SOURCES: tuple[str, ...] = ("grab", "synthetic", "stand_in")
 SPLITS: tuple[str, ...] = ("all", "train", "test")
 OBJECT_NAMES: tuple[str, ...] = tuple(
     f"{shape}_{size}" for shape in PROP_SIZES for size in PROP_SIZES[shape]
@@ -72,9 +74,9 @@ class Episode:
     Attributes:
       id: Unique id, e.g. ``s1_cube_medium_lift_0``.
       subject: Subject id.
-      object_name: One of ``OBJECT_NAMES``.
-      intent: One of ``INTENTS``.
-      source: ``"grab"`` or ``"synthetic"``.
+      object_name: One of ``OBJECT_NAMES`` (any prop name for stand-in grasps).
+      intent: One of ``INTENTS`` (``"hold"``, a still wrist, for stand-in grasps).
+      source: ``"grab"``, ``"synthetic"`` or ``"stand_in"``.
       frame_rate: Samples per second of the wrist trajectory (GRAB: 120 Hz).
       skeleton: The subject's capsule-hand skeleton.
       initial_qpos: (20,) finger joint angles at the initial frame (rad).
@@ -174,13 +176,13 @@ def _validate(ep: Episode, where: str) -> None:
             raise _fail(where, key, f"must be a string, got {type(getattr(ep, key)).__name__}")
     if not ep.id:
         raise _fail(where, "id", "must not be empty")
-    if ep.object_name not in OBJECT_NAMES:
+    if ep.source != "stand_in" and ep.object_name not in OBJECT_NAMES:
         raise _fail(
             where,
             "object_name",
             f"unknown object {ep.object_name!r}; valid: {', '.join(OBJECT_NAMES)}",
         )
-    if ep.intent not in INTENTS:
+    if ep.intent not in INTENTS and not (ep.source == "stand_in" and ep.intent == "hold"):
         raise _fail(where, "intent", f"unknown intent {ep.intent!r}; valid: {', '.join(INTENTS)}")
     if ep.source not in SOURCES:
         raise _fail(where, "source", f"unknown source {ep.source!r}; valid: {', '.join(SOURCES)}")
