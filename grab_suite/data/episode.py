@@ -378,8 +378,13 @@ def assign_splits(episodes: Iterable[tuple[str, str]]) -> dict[str, str]:
     return splits
 
 
+# Metadata copied into the manifest, when an episode has it (Table 4.1 inputs).
+_MANIFEST_METADATA = ("max_linear_acceleration_m_s2", "max_angular_acceleration_rad_s2")
+
+
 def _manifest_entry(ep: Episode, file: str, split: str) -> dict[str, Any]:
-    return {
+    extra = {k: ep.metadata[k] for k in _MANIFEST_METADATA if k in ep.metadata}
+    return extra | {
         "id": ep.id,
         "file": file,
         "subject": ep.subject,
