@@ -1,0 +1,196 @@
+"""Pose adaptation: hovering and over-penetrating contacts (thesis Alg. 3.1).
+
+For each finger, its proximity to the object is MuJoCo's own signed distance
+(``mj_geomDistance``) from the nearest of its capsules:
+
+* ``0 < proximity <= margin`` (hovering): a brute-force search over joint
+  changes ``{0, j_step, ..., j_max}`` for the three flexion joints (closing)
+  and ``{-j_max, ..., j_max}`` for the abduction joint takes the change of
+  smallest norm that brings the finger into contact (proximity < 0). The
+  thesis searched ``{0 .. j_max}^4``; abduction gets both signs here because
+  a hovering finger may need to move sideways either way.
+* ``proximity < -r_max`` (over-penetration, from the data or the search):
+  the deepest contact point is moved out along the contact normal by
+  ``r_step`` per iteration, through the pseudo-inverse of the finger's
+  translational contact Jacobian (``mj_jac``), until the depth is <= r_max.
+* Fingers farther than ``margin``, or in contact within ``r_max``, are left
+  exactly as they are.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import mujoco
+import numpy as np
+
+from grab_suite.entities import FINGERS
+from grab_suite.scene import GraspScene
+
+__all__ = ["AdaptationConfig", "AdaptationResult", "adapt_pose"]
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptationConfig:
+    """Parameters of Alg. 3.1.
+
+    Attributes:
+      margin: Proximity margin m (m) within which a finger should touch: the
+        GRAB contact threshold of 4.5 mm (thesis Sec. 3.3).
+      j_step: Joint change step (rad) of the hovering search.
+      j_max: Largest joint change (rad) of the hovering search; 0.3 rad moves
+        a fingertip about 15 mm on a 5 cm lever, several times the 1-4 mm
+        hovering gaps seen in mocap (thesis Sec. 3.3).
+      r_max: Largest accepted penetration (m): the solimp width of 1 mm
+        (thesis Sec. 3.11), beyond which the contact is at full impedance.
+      r_step: Step along the contact normal (m) per penetration iteration.
+      max_penetration_iterations: Cap on those iterations per finger.
+    """
+
+    margin: float = 0.0045
+    j_step: float = 0.025
+    j_max: float = 0.3
+    r_max: float = 0.001
+    r_step: float = 0.0002
+    max_penetration_iterations: int = 200
+
+    def __post_init__(self) -> None:
+        for name in ("margin", "j_step", "j_max", "r_max", "r_step"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"AdaptationConfig.{name} must be positive, got {value!r}")
+        if self.j_step > self.j_max:
+            raise ValueError("AdaptationConfig.j_step must not exceed j_max")
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptationResult:
+    """Corrected finger angles and what happened to each finger.
+
+    Attributes:
+      qpos: (20,) corrected joint angles.
+      actions: finger -> one of "far" (beyond the margin, untouched), "ok"
+        (in contact within r_max, untouched), "hover_fixed", "penetration_fixed",
+        "hover_unresolved", "penetration_unresolved".
+      proximity_before, proximity_after: finger -> signed distance (m).
+    """
+
+    qpos: np.ndarray
+    actions: dict[str, str]
+    proximity_before: dict[str, float]
+    proximity_after: dict[str, float]
+
+    @property
+    def fingers_in_contact(self) -> tuple[str, ...]:
+        return tuple(f for f in FINGERS if self.proximity_after[f] <= 0.0)
+
+
+def _search_offsets(config: AdaptationConfig) -> np.ndarray:
+    """All joint changes of the hovering search, sorted by norm (ties: lexicographic)."""
+    n = round(config.j_max / config.j_step)
+    steps = config.j_step * np.arange(n + 1)
+    abduction = config.j_step * np.arange(-n, n + 1)
+    grid = np.array(list(itertools.product(abduction, steps, steps, steps)))
+    order = np.lexsort((*grid.T[::-1], np.linalg.norm(grid, axis=1)))
+    return grid[order][1:]  # the zero change is the current pose
+
+
+def _fix_hover(scene: GraspScene, q: np.ndarray, finger: str, offsets: np.ndarray) -> bool:
+    f = FINGERS.index(finger)
+    joints = slice(4 * f, 4 * f + 4)
+    lo, hi = scene.ranges[joints, 0], scene.ranges[joints, 1]
+    geoms = scene.finger_geoms[finger]
+    base = q[joints].copy()
+    for delta in offsets:
+        candidate = base + delta
+        if np.any(candidate < lo) or np.any(candidate > hi):
+            continue
+        trial = q.copy()
+        trial[joints] = candidate
+        if scene.kinematic_distance(trial, geoms) < 0.0:
+            q[joints] = candidate
+            return True
+    return False
+
+
+def _deepest_contact(scene: GraspScene, finger: str) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """(point, normal into the object, hand geom, distance) of the finger's deepest contact."""
+    data = scene.physics.data
+    best = None
+    geoms = scene.finger_geoms[finger]
+    for i in range(data.ncon):
+        c = data.contact[i]
+        if c.geom1 == scene.object_geom and c.geom2 in geoms:
+            into, geom = -c.frame[:3], c.geom2  # normal points geom1 -> geom2
+        elif c.geom2 == scene.object_geom and c.geom1 in geoms:
+            into, geom = c.frame[:3], c.geom1
+        else:
+            continue
+        if best is None or c.dist < best[3]:
+            best = (np.array(c.pos), np.array(into), int(geom), float(c.dist))
+    return best
+
+
+def _fix_penetration(
+    scene: GraspScene, q: np.ndarray, finger: str, config: AdaptationConfig
+) -> bool:
+    f = FINGERS.index(finger)
+    joints = slice(4 * f, 4 * f + 4)
+    lo, hi = scene.ranges[joints, 0], scene.ranges[joints, 1]
+    dofs = scene.finger_dofs(finger)
+    model, data = scene.physics.model.ptr, scene.physics.data.ptr
+    jacp = np.zeros((3, scene.physics.model.nv))
+    for _ in range(config.max_penetration_iterations):
+        scene.joints.qpos = q
+        scene.physics.forward()
+        if scene.distance(q, scene.finger_geoms[finger]) >= -config.r_max:
+            return True
+        contact = _deepest_contact(scene, finger)
+        if contact is None:
+            return True
+        point, into, geom, _ = contact
+        body = scene.physics.model.geom_bodyid[geom]
+        mujoco.mj_jac(model, data, jacp, None, point, body)
+        step = np.linalg.pinv(jacp[:, dofs]) @ (-config.r_step * into)
+        q[joints] = np.clip(q[joints] + step, lo, hi)
+    return scene.distance(q, scene.finger_geoms[finger]) >= -config.r_max
+
+
+def adapt_pose(
+    scene: GraspScene,
+    qpos: np.ndarray,
+    object_pos: np.ndarray,
+    object_quat: np.ndarray,
+    config: AdaptationConfig = AdaptationConfig(),
+) -> AdaptationResult:
+    """Runs Alg. 3.1 on a grasp given in the wrist frame."""
+    scene.set_state(qpos, object_pos, object_quat)
+    q = np.array(qpos, dtype=float)
+    offsets = None
+    actions, before, after = {}, {}, {}
+    for finger in FINGERS:
+        geoms = scene.finger_geoms[finger]
+        proximity = scene.distance(q, geoms)
+        before[finger] = proximity
+        if proximity > config.margin:
+            actions[finger] = "far"
+        elif proximity > 0.0:
+            if offsets is None:
+                offsets = _search_offsets(config)
+            ok = _fix_hover(scene, q, finger, offsets)
+            actions[finger] = "hover_fixed" if ok else "hover_unresolved"
+        elif proximity >= -config.r_max:
+            actions[finger] = "ok"
+        else:
+            actions[finger] = "penetration"
+        if actions[finger] in ("hover_fixed", "penetration"):
+            if scene.distance(q, geoms) < -config.r_max:
+                ok = _fix_penetration(scene, q, finger, config)
+                if actions[finger] == "penetration":
+                    actions[finger] = "penetration_fixed" if ok else "penetration_unresolved"
+            elif actions[finger] == "penetration":
+                actions[finger] = "penetration_fixed"
+        after[finger] = scene.distance(q, geoms)
+    scene.set_state(q, object_pos, object_quat)
+    return AdaptationResult(qpos=q, actions=actions, proximity_before=before, proximity_after=after)

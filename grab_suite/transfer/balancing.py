@@ -1,0 +1,260 @@
+"""Contact constraint force balancing (thesis Sec. 3.7.1.3, Alg. 3.2).
+
+MuJoCo's contact force depends on the contact distance (solref/solimp
+impedance), so the force-closure forces (Sec. 3.7.1.1) only stand if each
+contact sits at the depth where MuJoCo produces them. Alg. 3.2 iterates:
+
+1. solve force closure on the current pose and turn it into joint torques
+   (tau = J_c^T f_c, plus the fingers' own weight);
+2. for each finger geom in contact, move it along its contact normal (through
+   the pseudo-inverse of its contact Jacobian) until MuJoCo's normal force
+   there, with those torques applied and the object free, matches the
+   force-closure target (``mj_contactForce``);
+3. repeat until the pose changes by less than ``pose_margin``.
+
+Step 2 is a one-dimensional root search along the normal: the thesis steps
+by ``r_step`` towards the sign of the force error; here the step brackets the
+root and bisection then refines it to ``force_tolerance``.
+
+Palm contacts cannot move (the palm is rigid with the wrist); they keep the
+force the solver gives them, and the outer iteration re-solves force closure
+around them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+
+from grab_suite.scene import GraspScene
+from grab_suite.transfer.force_closure import (
+    joint_torques as contact_joint_torques,
+)
+from grab_suite.transfer.force_closure import (
+    object_contacts,
+    solve_force_closure,
+)
+
+__all__ = ["BalanceConfig", "BalanceResult", "balance_grasp", "mujoco_normal_forces"]
+
+
+@dataclasses.dataclass(frozen=True)
+class BalanceConfig:
+    """Parameters of Alg. 3.2.
+
+    Attributes:
+      pose_margin: Stop when an outer iteration changes the finger angles by
+        less than this (rad, Euclidean over the 20 joints): Alg. 3.2's m.
+      r_step: Step along the contact normal (m) when bracketing a depth. The
+        solimp width is 1 mm (thesis Sec. 3.11), so steps of 50 um resolve
+        the impedance ramp.
+      max_bracket_steps: Cap on bracketing steps per contact.
+      bisections: Bisection steps per contact once bracketed.
+      force_tolerance: Relative normal-force error accepted per contact
+        (the issue's acceptance: within 5%).
+      force_floor: Force (N) below which errors are judged absolutely
+        (a target of 0.01 N need not match to 5%).
+      max_iterations: Cap on outer iterations.
+      friction_margin: Force closure is solved with every friction
+        coefficient divided by this, so the balanced forces hold the load
+        with this margin inside the real friction cones. 1.2 is the thesis's
+        20% overgrip (Sec. 4.2; humans keep 10-40%, Sec. 1.1): the grasp
+        squeezes 20% harder than the least that holds the load.
+    """
+
+    pose_margin: float = 1e-4
+    r_step: float = 5e-5
+    max_bracket_steps: int = 40
+    bisections: int = 30
+    force_tolerance: float = 0.05
+    force_floor: float = 0.05
+    max_iterations: int = 8
+    friction_margin: float = 1.2
+
+
+@dataclasses.dataclass(frozen=True)
+class BalanceResult:
+    """Outcome of balancing.
+
+    Attributes:
+      feasible: Force closure had a solution at every iteration.
+      reason: Why not, if not.
+      qpos: (20,) balanced finger angles.
+      joint_torques: (20,) torques that hold the balanced grasp (no overgrip).
+      target_forces: hand geom id -> force-closure normal force (N).
+      achieved_forces: hand geom id -> MuJoCo normal force (N) at the end.
+      max_force_error: largest relative error over finger contacts.
+      iterations: outer iterations run.
+      converged: the pose margin was reached.
+    """
+
+    feasible: bool
+    reason: str
+    qpos: np.ndarray
+    joint_torques: np.ndarray
+    target_forces: dict[int, float]
+    achieved_forces: dict[int, float]
+    max_force_error: float
+    iterations: int
+    converged: bool
+
+
+def mujoco_normal_forces(
+    scene: GraspScene,
+    qpos: np.ndarray,
+    torques: np.ndarray,
+    object_pos: np.ndarray,
+    object_quat: np.ndarray,
+) -> dict[int, float]:
+    """MuJoCo's normal force (N) per hand geom touching the object, at rest with ``torques``."""
+    scene.physics.data.qvel[:] = 0
+    scene.actuators.ctrl = torques
+    scene.set_state(qpos, object_pos, object_quat)
+    data = scene.physics.data
+    forces: dict[int, float] = {}
+    wrench = np.zeros(6)
+    for i in range(data.ncon):
+        c = data.contact[i]
+        if c.geom1 == scene.object_geom and c.geom2 in scene.hand_geoms:
+            geom = int(c.geom2)
+        elif c.geom2 == scene.object_geom and c.geom1 in scene.hand_geoms:
+            geom = int(c.geom1)
+        else:
+            continue
+        mujoco.mj_contactForce(scene.physics.model.ptr, data.ptr, i, wrench)
+        forces[geom] = forces.get(geom, 0.0) + float(wrench[0])
+    return forces
+
+
+def _error(achieved: float, target: float, config: BalanceConfig) -> float:
+    return abs(achieved - target) / max(target, config.force_floor)
+
+
+def balance_grasp(
+    scene: GraspScene,
+    qpos: np.ndarray,
+    object_pos: np.ndarray,
+    object_quat: np.ndarray,
+    wrench: np.ndarray,
+    config: BalanceConfig = BalanceConfig(),
+) -> BalanceResult:
+    """Runs Alg. 3.2 on an adapted grasp (wrist frame; ``wrench`` in that frame)."""
+    q = np.array(qpos, dtype=float)
+    model = scene.physics.model
+    jacp = np.zeros((3, model.nv))
+    centre = None
+    torques = np.zeros(20)
+    targets: dict[int, float] = {}
+    converged = False
+    iteration = 0
+    for iteration in range(1, config.max_iterations + 1):
+        scene.set_state(q, object_pos, object_quat)
+        centre = scene.physics.data.xipos[scene.object_body].copy()
+        contacts = object_contacts(scene.physics, scene.object_geom, scene.hand_geoms)
+        margin = [
+            dataclasses.replace(c, friction=c.friction / config.friction_margin) for c in contacts
+        ]
+        closure = solve_force_closure(margin, centre, wrench)
+        if not closure.feasible:
+            return BalanceResult(
+                False, closure.reason, q, torques, {}, {}, np.inf, iteration, False
+            )
+        torques = contact_joint_torques(scene.physics, contacts, closure.forces, scene.dofs)
+        targets = {}
+        for contact, force in zip(contacts, closure.forces):
+            targets[contact.hand_geom] = targets.get(contact.hand_geom, 0.0) + float(force[0])
+        q_start = q.copy()
+        for geom, target in targets.items():
+            finger = scene.finger_of_geom(geom)
+            if finger is None:
+                continue  # palm: rigid with the wrist
+            q = _balance_contact(
+                scene, q, torques, geom, finger, target, object_pos, object_quat, jacp, config
+            )
+        if np.linalg.norm(q - q_start) < config.pose_margin:
+            converged = True
+            break
+    achieved = mujoco_normal_forces(scene, q, torques, object_pos, object_quat)
+    finger_errors = [
+        _error(achieved.get(g, 0.0), t, config)
+        for g, t in targets.items()
+        if scene.finger_of_geom(g) is not None
+    ]
+    return BalanceResult(
+        feasible=True,
+        reason="",
+        qpos=q,
+        joint_torques=torques,
+        target_forces=targets,
+        achieved_forces=achieved,
+        max_force_error=max(finger_errors, default=0.0),
+        iterations=iteration,
+        converged=converged,
+    )
+
+
+def _balance_contact(
+    scene, q, torques, geom, finger, target, object_pos, object_quat, jacp, config: BalanceConfig
+) -> np.ndarray:
+    """Moves one finger along its contact normal until MuJoCo's force there is the target."""
+    f = ("thumb", "index", "middle", "ring", "pinky").index(finger)
+    joints = slice(4 * f, 4 * f + 4)
+    lo, hi = scene.ranges[joints, 0], scene.ranges[joints, 1]
+    scene.set_state(q, object_pos, object_quat)
+    data = scene.physics.data
+    points, normals = [], []
+    for i in range(data.ncon):
+        c = data.contact[i]
+        if c.geom1 == scene.object_geom and c.geom2 == geom:
+            points.append(c.pos.copy())
+            normals.append(-c.frame[:3])
+        elif c.geom2 == scene.object_geom and c.geom1 == geom:
+            points.append(c.pos.copy())
+            normals.append(c.frame[:3].copy())
+    if not points:
+        return q
+    point = np.mean(points, axis=0)
+    into = np.mean(normals, axis=0)
+    into /= np.linalg.norm(into)
+    mujoco.mj_jac(
+        scene.physics.model.ptr, data.ptr, jacp, None, point, scene.physics.model.geom_bodyid[geom]
+    )
+    direction = np.linalg.pinv(jacp[:, scene.finger_dofs(finger)]) @ into  # rad per m
+
+    def pose(s: float) -> np.ndarray:
+        trial = q.copy()
+        trial[joints] = np.clip(q[joints] + s * direction, lo, hi)
+        return trial
+
+    def error(s: float) -> float:  # > 0: too much force
+        return (
+            mujoco_normal_forces(scene, pose(s), torques, object_pos, object_quat).get(geom, 0.0)
+            - target
+        )
+
+    e0 = error(0.0)
+    if _error(e0 + target, target, config) <= config.force_tolerance:
+        return q
+    # Bracket: step deeper if the force is too low, out if too high (Alg. 3.2).
+    step = -config.r_step if e0 > 0 else config.r_step
+    a, ea = 0.0, e0
+    for _ in range(config.max_bracket_steps):
+        b = a + step
+        eb = error(b)
+        if np.sign(eb) != np.sign(ea):
+            break
+        a, ea = b, eb
+    else:
+        return pose(a)  # no sign change within reach: best effort
+    for _ in range(config.bisections):
+        mid = 0.5 * (a + b)
+        em = error(mid)
+        if _error(em + target, target, config) <= config.force_tolerance / 4:
+            return pose(mid)
+        if np.sign(em) == np.sign(ea):
+            a, ea = mid, em
+        else:
+            b = mid
+    return pose(0.5 * (a + b))
