@@ -47,7 +47,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_experiment(args: argparse.Namespace) -> int:
     from grab_suite.experiment import run_experiment
 
-    path = run_experiment(args.out, episodes_per_domain=args.episodes, seed=args.seed)
+    path = run_experiment(
+        args.out, overgrips=args.overgrip, max_episodes=args.max_episodes, workers=args.workers
+    )
     print(f"report: {path}/report.md")
     return 0
 
@@ -73,6 +75,29 @@ def _cmd_synthesize(args: argparse.Namespace) -> int:
     }
     path = write_episode_dir(args.out, episodes, report=report)
     print(f"{len(episodes)} synthetic episodes ({len(failures)} failed) -> {path}")
+    if not args.no_transfer:
+        _print_transfer(_transfer(args.out, args.workers))
+    return 0
+
+
+def _transfer(directory: str, workers: int, force: bool = False) -> dict:
+    from grab_suite.transfer import transfer_directory
+
+    return transfer_directory(directory, workers=workers, force=force)
+
+
+def _print_transfer(report: dict) -> None:
+    rate = report["episodes_per_second"]
+    print(
+        f"transfer: {report['n_ok']} ok, {report['n_infeasible']} infeasible, "
+        f"{report['n_cached']} cached; {report['n_transferred']} transferred in "
+        f"{report['seconds']:.1f} s ({rate if rate is None else f'{rate:.2f}'} episodes/s, "
+        f"{report['workers']} workers)"
+    )
+
+
+def _cmd_transfer(args: argparse.Namespace) -> int:
+    _print_transfer(_transfer(args.episodes, args.workers, args.force))
     return 0
 
 
@@ -94,6 +119,23 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     )
     for item in report["skipped"][:20]:
         print(f"  skipped: {item['reason']}")
+    if not args.no_transfer and report["n_episodes"]:
+        _print_transfer(_transfer(args.out, args.workers))
+    return 0
+
+
+def _cmd_baseline(args: argparse.Namespace) -> int:
+    from grab_suite.analysis.baseline import run_baseline, write_baseline_report
+
+    records = run_baseline(
+        args.episodes,
+        split=args.split,
+        overgrips=args.overgrip,
+        max_episodes=args.max_episodes,
+        workers=args.workers,
+    )
+    path = write_baseline_report(records, args.out)
+    print(f"report: {path}")
     return 0
 
 
@@ -115,6 +157,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--objects", nargs="+", choices=OBJECT_NAMES)
     p.add_argument("--intents", nargs="+", choices=INTENTS)
     p.add_argument("--workers", type=int, default=1, help="processes")
+    p.add_argument("--no-transfer", action="store_true", help="skip the transfer pipeline")
     p.set_defaults(fn=_cmd_synthesize)
 
     p = sub.add_parser("convert", help="convert your GRAB download into episodes")
@@ -124,7 +167,37 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--objects", nargs="+", choices=OBJECT_NAMES)
     p.add_argument("--intents", nargs="+", choices=INTENTS)
     p.add_argument("--workers", type=int, default=1, help="processes")
+    p.add_argument("--no-transfer", action="store_true", help="skip the transfer pipeline")
     p.set_defaults(fn=_cmd_convert)
+
+    p = sub.add_parser(
+        "transfer",
+        help="pose adaptation, force closure and balancing of a "
+        "directory of episodes (cached by parameter hash)",
+    )
+    p.add_argument("--episodes", required=True, help="episode folder (rewritten in place)")
+    p.add_argument("--workers", type=int, default=1, help="processes")
+    p.add_argument("--force", action="store_true", help="redo cached transfers")
+    p.set_defaults(fn=_cmd_transfer)
+
+    p = sub.add_parser(
+        "baseline",
+        help="initial grasp duration with constant joint forces "
+        "(thesis Sec. 4.2): JSON, report, figures",
+    )
+    p.add_argument("--episodes", default=None, help="episode folder (default: embedded set)")
+    p.add_argument("--split", default="all", choices=("all", "train", "test"))
+    p.add_argument(
+        "--overgrip",
+        type=float,
+        nargs="+",
+        default=[1.2],
+        help="overgrips to sweep (1.2 = the transfer's forces as they are)",
+    )
+    p.add_argument("--max-episodes", type=int, default=None)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--out", default="reports/baseline")
+    p.set_defaults(fn=_cmd_baseline)
 
     p = sub.add_parser("bench", help="env.step versus raw mj_step throughput, as a ratio")
     p.add_argument("--domain", default="cube_medium")
@@ -137,8 +210,15 @@ def _parser() -> argparse.ArgumentParser:
         "experiment", help="the main job on the embedded data; prints the report folder"
     )
     p.add_argument("--out", default="reports/experiment")
-    p.add_argument("--episodes", type=int, default=3, help="episodes per object")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--overgrip",
+        type=float,
+        nargs="+",
+        default=[1.2, 1.8, 2.4],
+        help="overgrips of the constant-force sweep",
+    )
+    p.add_argument("--max-episodes", type=int, default=None, help="for a quick run")
+    p.add_argument("--workers", type=int, default=2)
     p.set_defaults(fn=_cmd_experiment)
     return parser
 

@@ -30,6 +30,7 @@ from grab_suite import physics_defaults
 from grab_suite.data import Episode, load_episodes
 from grab_suite.entities import PROP_SIZES, make_prop
 from grab_suite.tasks import DEFAULT_CONTROL_TIMESTEP, make_task
+from grab_suite.transfer import is_usable
 
 __all__ = [
     "ALL_TASKS",
@@ -79,9 +80,11 @@ def _build(
             for e in episodes
             if e.object_name in objects and (intents is None or e.intent in intents)
         ]
+    # Grasps that transfer found infeasible are kept out of the task set.
+    chosen = [e for e in chosen if is_usable(e)]
     if not chosen:
         raise ValueError(
-            f"no episodes for domain {domain!r} (split={split!r}, intents={intents!r})"
+            f"no usable episodes for domain {domain!r} (split={split!r}, intents={intents!r})"
         )
     names = sorted({e.object_name for e in chosen})
     task = make_task(

@@ -212,6 +212,12 @@ class GraspStability(composer.Task):
         self._grasp_loss = grasp_loss
         self._params = physics_params
         self._plans: dict[str, _EpisodePlan] = {}
+        self._episode_index = {e.id: i for i, e in enumerate(episodes)}
+        self._selected: str | None = None
+        self._force_sum = 0.0
+        self._steps = 0
+        self._lost_at: float | None = None
+        self._time = 0.0
 
         self._episode = episodes[0]
         self._hand = self._hands[self._episode.subject]
@@ -332,8 +338,22 @@ class GraspStability(composer.Task):
             self._plans[episode.id] = plan
         return plan
 
+    def select_episode(self, episode_id: str | None) -> None:
+        """Makes the next reset use this episode (None: draw at random again).
+
+        For evaluations that visit every episode once, in order.
+        """
+        if episode_id is not None and episode_id not in self._episode_index:
+            raise ValueError(
+                f"unknown episode {episode_id!r} for this task ({len(self._episodes)} episodes)"
+            )
+        self._selected = episode_id
+
     def initialize_episode_mjcf(self, random_state: np.random.RandomState) -> None:
-        episode = self._episodes[random_state.randint(len(self._episodes))]
+        if self._selected is not None:
+            episode = self._episodes[self._episode_index[self._selected]]
+        else:
+            episode = self._episodes[random_state.randint(len(self._episodes))]
         hand = self._hands[episode.subject]
         prop = self._props[episode.object_name]
         if hand is not self._hand:
@@ -377,6 +397,30 @@ class GraspStability(composer.Task):
         )
         self._lost = False
         self._step_index = 0
+        self._force_sum = 0.0
+        self._steps = 0
+        self._lost_at = None
+        self._time = 0.0
+
+    @property
+    def episode_metrics(self) -> dict[str, object]:
+        """How the current episode went so far (thesis Sec. 4.2 quantities).
+
+        ``stable_duration_s`` is the time until the grasp was lost, or the
+        time so far if it has not been; ``relative_duration`` divides it by
+        the trajectory's duration; ``mean_grip_force_N`` averages the total
+        hand-object normal force over the control steps taken.
+        """
+        plan = self._plan(self._episode)
+        duration = self._lost_at if self._lost_at is not None else self._time
+        return {
+            "episode_id": self._episode.id,
+            "stable_duration_s": float(duration),
+            "relative_duration": float(min(1.0, duration / plan.duration)),
+            "held_to_end": bool(self._lost_at is None and self._time >= plan.duration - 1e-9),
+            "mean_grip_force_N": self._force_sum / self._steps if self._steps else 0.0,
+            "physics_diverged": False,
+        }
 
     def action_spec(self, physics: mjcf.Physics) -> specs.BoundedArray:
         limits = physics.bind(self._hand.actuators).ctrlrange
@@ -418,6 +462,11 @@ class GraspStability(composer.Task):
         relative = self._initial_rel_mat.T @ mat
         rotation = float(np.arccos(np.clip((np.trace(relative) - 1.0) / 2.0, -1.0, 1.0)))
         self._lost = self._grasp_loss.is_lost(displacement, rotation)
+        self._time = float(physics.data.time)
+        self._steps += 1
+        self._force_sum += self._normal_force(physics)
+        if self._lost and self._lost_at is None:
+            self._lost_at = self._time
 
     def get_reward(self, physics: mjcf.Physics) -> float:
         if self._reward == "constant":

@@ -31,13 +31,44 @@ def test_unknown_tag_is_a_clear_error(capsys):
 
 def test_experiment_writes_report(tmp_path, capsys):
     out = tmp_path / "report"
-    assert cli.main(["experiment", "--out", str(out), "--episodes", "1"]) == 0
+    args = [
+        "experiment",
+        "--out",
+        str(out),
+        "--max-episodes",
+        "2",
+        "--overgrip",
+        "1.2",
+        "--workers",
+        "1",
+    ]
+    assert cli.main(args) == 0
     assert str(out) in capsys.readouterr().out
-    results = json.loads((out / "results.json").read_text())
-    assert results["summary"]["n_episodes"] == 12
+    results = json.loads((out / "baseline" / "baseline.json").read_text())
+    assert results["summary"]["n_episodes"] == 2
     assert all(0.0 <= r["relative_duration"] <= 1.0 for r in results["records"])
-    assert (out / "durations.png").stat().st_size > 1000
+    assert (out / "baseline" / "fig4_1_durations.png").stat().st_size > 1000
     assert "synthetic" in (out / "report.md").read_text()
+
+
+def test_synthesize_and_transfer_cli(tmp_path, capsys):
+    out = tmp_path / "set"
+    args = [
+        "synthesize",
+        "--out",
+        str(out),
+        "--subjects",
+        "1",
+        "--objects",
+        "sphere_small",
+        "--intents",
+        "lift",
+    ]
+    assert cli.main(args) == 0
+    printed = capsys.readouterr().out
+    assert "1 synthetic episodes" in printed and "transfer:" in printed
+    assert cli.main(["transfer", "--episodes", str(out)]) == 0
+    assert "1 cached" in capsys.readouterr().out
 
 
 def test_bench_prints_ratio(capsys):

@@ -17,6 +17,7 @@ from grab_suite.tasks import (
 from grab_suite import suite
 from grab_suite.data import episode_trajectory, load_episodes, write_episode_dir
 from grab_suite.entities import MeshProp, make_prop
+from grab_suite.transfer import is_usable
 
 
 def test_registry_contents():
@@ -44,7 +45,20 @@ def test_unknown_names():
         suite.load("cube_small", "stabilize_constant", task_kwargs={"colour": "red"})
 
 
-@pytest.mark.parametrize("domain,task", suite.ALL_TASKS)
+# Domains whose embedded synthetic episodes all fail transfer (see README,
+# "Known limitations"): loading them must fail clearly, naming the domain.
+EMPTY_DOMAINS = ("cube_large",)
+
+
+@pytest.mark.parametrize("domain", EMPTY_DOMAINS)
+def test_empty_domain_fails_clearly(domain):
+    with pytest.raises(ValueError, match=f"no usable episodes for domain '{domain}'"):
+        suite.load(domain, "stabilize_constant")
+
+
+@pytest.mark.parametrize(
+    "domain,task", [(d, t) for d, t in suite.ALL_TASKS if d not in EMPTY_DOMAINS]
+)
 def test_smoke(domain, task):
     env = suite.load(domain, task, task_kwargs={"random": 0})
     action_spec = env.action_spec()
@@ -144,23 +158,23 @@ def test_domain_uses_only_its_object_and_split():
     env = suite.load("cube_small", "stabilize_constant", task_kwargs={"random": 0, "split": "test"})
     episodes = env.task.episodes
     assert episodes and {e.object_name for e in episodes} == {"cube_small"}
-    test_ids = {e.id for e in load_episodes(split="test", objects=["cube_small"])}
+    test_ids = {e.id for e in load_episodes(split="test", objects=["cube_small"]) if is_usable(e)}
     assert {e.id for e in episodes} == test_ids
     everything = suite.load("all", "stabilize_constant", task_kwargs={"intents": ["use"]})
     assert {e.intent for e in everything.task.episodes} == {"use"}
-    assert len({e.object_name for e in everything.task.episodes}) == 12
+    assert len({e.object_name for e in everything.task.episodes}) >= 10
 
 
 def test_episodes_from_a_directory_and_the_environment(tmp_path, monkeypatch):
-    chosen = load_episodes(objects=["sphere_small"])[:3]
+    chosen = [e for e in load_episodes(objects=["sphere_small"]) if is_usable(e)][:3]
     write_episode_dir(tmp_path, chosen)
     env = suite.load("sphere_small", "stabilize_constant", task_kwargs={"episodes": str(tmp_path)})
     assert {e.id for e in env.task.episodes} == {e.id for e in chosen}
     monkeypatch.setenv("GRAB_SUITE_EPISODES", str(tmp_path))
     env = suite.load("sphere_small", "stabilize_constant")
     assert len(env.task.episodes) == 3
-    with pytest.raises(ValueError, match="no episodes for domain 'cube_large'"):
-        suite.load("cube_large", "stabilize_constant")
+    with pytest.raises(ValueError, match="no usable episodes for domain 'cube_medium'"):
+        suite.load("cube_medium", "stabilize_constant")
 
 
 def test_wrist_follows_the_episode_trajectory():

@@ -17,6 +17,7 @@ from grab_suite.data.synthetic import (
 )
 from grab_suite.entities import FINGERS, CapsuleHand, GraspArena, make_prop
 from grab_suite.geometry import min_geom_distance
+from grab_suite.transfer import transfer_episodes
 
 SAMPLE = [(0, "cube_small", "lift"), (3, "sphere_large", "use"), (7, "pyramid_medium", "offhand")]
 
@@ -27,8 +28,10 @@ def shipped():
 
 
 def test_regenerated_sample_is_identical_to_shipped_files():
+    """The shipped set is `grab-suite synthesize --seed 0` followed by transfer."""
     episodes, failures = synthesize_episodes(SyntheticConfig(), only=SAMPLE, progress=False)
     assert not failures
+    episodes = transfer_episodes(episodes, progress=False)
     directory = embedded_episodes_dir()
     for episode in episodes:
         path = os.path.join(directory, "episodes", f"{episode.id}.npz")
@@ -36,8 +39,10 @@ def test_regenerated_sample_is_identical_to_shipped_files():
 
 
 def test_shipped_set_covers_objects_intents_subjects(shipped):
-    assert 450 <= len(shipped) <= 550  # the thesis had 503 episodes
-    assert {e.object_name for e in shipped} == set(OBJECT_NAMES)
+    assert 400 <= len(shipped) <= 550  # the thesis had 503 episodes
+    failed = read_manifest(embedded_episodes_dir())["report"]["failed"]
+    assert len(shipped) + len(failed) == 480  # 10 subjects x 12 objects x 4 intents
+    assert {e.object_name for e in shipped} == set(OBJECT_NAMES)  # (cube_large: see README)
     assert {e.intent for e in shipped} == set(INTENTS)
     assert len({e.subject for e in shipped}) >= 10
     assert {e.source for e in shipped} == {"synthetic"}

@@ -32,7 +32,6 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
-from dm_control import mjcf
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation, Slerp
 from tqdm import tqdm
@@ -40,10 +39,17 @@ from tqdm import tqdm
 from grab_suite.data.episode import INTENTS, OBJECT_NAMES, Episode
 from grab_suite.data.retarget import fit_joint_angles
 from grab_suite.data.trajectory import WristTrajectory
-from grab_suite.entities import FINGERS, CapsuleHand, GraspArena, HandSkeleton, make_prop
+from grab_suite.entities import FINGERS, HandSkeleton
 from grab_suite.entities.kinematics import forward_kinematics, joint_ranges
 from grab_suite.entities.skeleton import KEYPOINT_NAMES
 from grab_suite.geometry import min_geom_distance, rotation_aligning, wxyz, xyzw
+from grab_suite.scene import GraspScene
+from grab_suite.transfer.force_closure import (
+    external_wrench,
+    object_contacts,
+    solve_force_closure,
+)
+from grab_suite.transfer.pipeline import DEFAULT_OVERGRIP
 
 __all__ = [
     "GRASP_TYPES",
@@ -92,7 +98,17 @@ _THUMB_OPEN = np.array([1.0, -0.25, -0.1, -0.2])
 # The thumb's closing path reaches opposition (its tip on the fingertips'
 # centroid) when the fingers are this far along theirs; it continues beyond.
 _S_MEET = 0.7
-_CONTACT_DEPTH = 0.0005  # contact distance of a correct contact (m), half the solimp width
+# Shifts (m, wrist-frame x then y) of a power grasp's object off the palm
+# centre, tried in order: towards the wrist and the thumb, so the thumb can
+# reach round a large object.
+_POWER_OFFSETS = ((0.0, 0.0), (-0.01, 0.01), (0.0, 0.02), (-0.02, 0.02), (-0.02, 0.035))
+_CONTACT_DEPTH = 0.0005
+_GRAVITY = np.array([0.0, 0.0, -9.80665])  # standard gravity (ISO 80000-3)
+# Starting wrist orientations tried per grasp before the next grasp type.
+_ORIENTATION_TRIES = 16
+# Steps (m) and their cap for moving a precision-grasped object out of the palm.
+_PALM_CLEARANCE_STEP = 0.002
+_PALM_CLEARANCE_STEPS = 30  # contact distance of a correct contact (m), half the solimp width
 _SCAN_STEPS = 60
 _BISECTIONS = 24
 
@@ -177,40 +193,7 @@ def make_subjects(config: SyntheticConfig = SyntheticConfig()) -> list[Subject]:
 # -- grasp synthesis ----------------------------------------------------------
 
 
-class _GraspModel:
-    """A compiled hand + object model for grasp searches (the hand at the origin)."""
-
-    def __init__(self, skeleton: HandSkeleton, object_name: str) -> None:
-        self.hand = CapsuleHand(skeleton)
-        self.prop = make_prop(object_name)
-        arena = GraspArena()
-        arena.add_free_entity(self.hand)
-        arena.add_free_entity(self.prop)
-        self.physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
-        self.physics.model.opt.gravity[:] = 0
-        self.hand.set_pose(self.physics, position=np.zeros(3), quaternion=[1.0, 0, 0, 0])
-        self.joints = self.physics.bind(self.hand.joints)
-        self.target = int(self.physics.bind(self.prop.geom).element_id)
-        self.finger_geoms = {
-            f: [int(self.physics.bind(g).element_id) for g in self.hand.finger_geoms(f)]
-            for f in FINGERS
-        }
-        self.palm_geoms = [
-            int(self.physics.bind(g).element_id)
-            for g in (self.hand.palm_geom, *self.hand.segment_geoms[::4])
-        ]
-        self.ranges = joint_ranges(skeleton)
-
-    def place(self, pos: np.ndarray, quat: np.ndarray) -> None:
-        self.prop.set_pose(self.physics, position=pos, quaternion=quat)
-
-    def distance(self, qpos: np.ndarray, geoms: Sequence[int]) -> float:
-        self.joints.qpos = qpos
-        self.physics.forward()
-        return min_geom_distance(self.physics, geoms, self.target)
-
-
-def _closing_path(model: _GraspModel, finger: str, thumb_closed: np.ndarray):
+def _closing_path(model: GraspScene, finger: str, thumb_closed: np.ndarray):
     f = FINGERS.index(finger)
     lo, hi = model.ranges[4 * f : 4 * f + 4].T
     open_, closed = _FINGER_OPEN, _FINGER_CLOSED
@@ -244,10 +227,10 @@ def _thumb_opposition(skeleton: HandSkeleton, fingers: Sequence[str], s: float) 
     return fit.x
 
 
-def _first_contact(
-    model: _GraspModel, q: np.ndarray, finger: str, path: Callable, depth: float
-) -> float | None:
-    """Smallest s at which ``finger`` reaches contact distance ``-depth``; None if never."""
+def _path_distance(
+    model: GraspScene, q: np.ndarray, finger: str, path: Callable
+) -> Callable[[float], float]:
+    """The finger's distance to the object as a function of its closing fraction s."""
     f = FINGERS.index(finger)
     geoms = model.finger_geoms[finger]
 
@@ -255,6 +238,15 @@ def _first_contact(
         trial = q.copy()
         trial[4 * f : 4 * f + 4] = path(s)
         return model.distance(trial, geoms)
+
+    return dist
+
+
+def _first_contact(
+    model: GraspScene, q: np.ndarray, finger: str, path: Callable, depth: float
+) -> float | None:
+    """Smallest s at which ``finger`` reaches contact distance ``-depth``; None if never."""
+    dist = _path_distance(model, q, finger, path)
 
     if dist(0.0) <= -depth:
         return None  # touches even fully open: the object is in the way
@@ -271,7 +263,7 @@ def _first_contact(
 
 
 def _solve_for_distance(
-    model: _GraspModel,
+    model: GraspScene,
     q: np.ndarray,
     finger: str,
     path: Callable,
@@ -280,13 +272,7 @@ def _solve_for_distance(
     target: float,
 ) -> float:
     """s in [lo, hi] where the finger's distance to the object equals ``target``."""
-    f = FINGERS.index(finger)
-    geoms = model.finger_geoms[finger]
-
-    def dist(s: float) -> float:
-        trial = q.copy()
-        trial[4 * f : 4 * f + 4] = path(s)
-        return model.distance(trial, geoms)
+    dist = _path_distance(model, q, finger, path)
 
     for _ in range(_BISECTIONS):
         mid = 0.5 * (lo + hi)
@@ -307,26 +293,35 @@ def _object_quat(object_name: str, direction: np.ndarray, rng: np.random.Generat
 
 
 def _synthesize_grasp(
-    model: _GraspModel,
+    model: GraspScene,
     skeleton: HandSkeleton,
     object_name: str,
     grasp_type: str,
     rng: np.random.Generator,
+    offset: tuple[float, float] = (0.0, 0.0),
 ) -> dict | None:
-    """A grasp of the requested type, or None if the fingers cannot close on the object."""
+    """A grasp of the requested type, or None if the fingers cannot close on the object.
+
+    ``offset`` shifts a power grasp's object across the palm (wrist-frame x, y
+    in m), towards the thumb when the centred object is out of its reach.
+    """
     fingers = GRASP_TYPES[grasp_type]
     size = model.prop.edge if hasattr(model.prop, "edge") else model.prop.diameter
     q = np.zeros(20)
     if grasp_type == "power":
         # Object against the palm (wrist frame: below it), fingers wrap it.
         centre = model.physics.bind(model.hand.palm_geom).pos.copy()
+        centre[:2] += offset
         quat = _object_quat(object_name, np.array([0.0, 1.0, 0.0]), rng)
         low, high = centre[2] - 0.3, centre[2]
         for _ in range(40):
             mid = 0.5 * (low + high)
             model.place([centre[0], centre[1], mid], quat)
             model.physics.forward()
-            if min_geom_distance(model.physics, model.palm_geoms, model.target) > -_CONTACT_DEPTH:
+            if (
+                min_geom_distance(model.physics, model.palm_geoms, model.object_geom)
+                > -_CONTACT_DEPTH
+            ):
                 low = mid
             else:
                 high = mid
@@ -356,7 +351,16 @@ def _synthesize_grasp(
         quat = _object_quat(object_name, b - a, rng)
     model.place(pos, quat)
     model.physics.forward()
-    if min_geom_distance(model.physics, model.palm_geoms, model.target) < -0.002:
+    # A large object between thumb and fingertips may reach into the palm:
+    # move it out along the palmar normal until it clears the palm.
+    palmar = skeleton.palmar_normal
+    for _ in range(_PALM_CLEARANCE_STEPS):
+        if min_geom_distance(model.physics, model.palm_geoms, model.object_geom) >= 0.0:
+            break
+        pos = pos + _PALM_CLEARANCE_STEP * palmar
+        model.place(pos, quat)
+        model.physics.forward()
+    else:
         return None  # the object would sit inside the palm
     contacts = {}
     for finger in fingers:
@@ -367,12 +371,31 @@ def _synthesize_grasp(
         f = FINGERS.index(finger)
         q[4 * f : 4 * f + 4] = path(s)
         contacts[finger] = s
+    # Fingers left out of the grasp must not be inside the object: try the
+    # rest pose, the open end of the closing path, then full extension.
+    for finger in FINGERS:
+        if finger in contacts:
+            continue
+        f = FINGERS.index(finger)
+        joints = slice(4 * f, 4 * f + 4)
+        for pose in (
+            q[joints].copy(),
+            _closing_path(model, finger, thumb_closed)(0.0),
+            model.ranges[joints, 0],
+        ):
+            q[joints] = pose
+            if model.distance(q, model.finger_geoms[finger]) >= 0.0:
+                break
+        else:
+            return None
+    # A precision grasp needs the thumb opposing a finger; in a power grasp
+    # the palm opposes at least three fingers (whether either holds the
+    # object is checked by force closure in synthesize_episode).
     if grasp_type == "power":
-        # The palm opposes the fingers: at least three fingers must close on it.
         if len(contacts) < 3:
             return None
     elif "thumb" not in contacts or len(contacts) < 2:
-        return None  # precision grasps need the thumb opposing a finger
+        return None
     return {
         "qpos": q,
         "object_pos": pos,
@@ -384,7 +407,7 @@ def _synthesize_grasp(
 
 
 def _inject_errors(
-    model: _GraspModel, grasp: dict, config: SyntheticConfig, rng: np.random.Generator
+    model: GraspScene, grasp: dict, config: SyntheticConfig, rng: np.random.Generator
 ) -> tuple[np.ndarray, dict[str, list]]:
     """Moves contact fingers to hovering or penetrating poses, as mocap does."""
     q = grasp["qpos"].copy()
@@ -512,6 +535,29 @@ def _add_wobble(
     return positions, quats
 
 
+def _start_orientation(rng: np.random.Generator) -> Rotation:
+    """Wrist orientation above a table: palm between facing down and sideways, any heading."""
+    return Rotation.from_rotvec([0, 0, rng.uniform(-np.pi, np.pi)]) * Rotation.from_rotvec(
+        [rng.uniform(-np.pi / 2, 0.0), 0, 0]
+    )
+
+
+def _holds(model: GraspScene, grasp: dict, gravity: np.ndarray) -> bool:
+    """Whether the grasp's contacts can balance the object's weight (wrist-frame gravity)."""
+    model.joints.qpos = grasp["qpos"]
+    model.place(grasp["object_pos"], grasp["object_quat"])
+    model.physics.forward()
+    contacts = object_contacts(model.physics, model.object_geom, model.hand_geoms)
+    if not contacts:
+        return False
+    margin = [dataclasses.replace(c, friction=c.friction / DEFAULT_OVERGRIP) for c in contacts]
+    body = model.object_body
+    mass = float(model.physics.model.body_mass[body])
+    centre = model.physics.data.xipos[body].copy()
+    wrench = external_wrench(mass, np.eye(3), gravity, np.zeros(3), np.zeros(3))
+    return solve_force_closure(margin, centre, wrench).feasible
+
+
 # -- episodes -----------------------------------------------------------------
 
 
@@ -521,7 +567,7 @@ def synthesize_episode(
     intent: str,
     config: SyntheticConfig = SyntheticConfig(),
     *,
-    model: _GraspModel | None = None,
+    model: GraspScene | None = None,
 ) -> Episode:
     """One synthetic episode, a pure function of its arguments."""
     if object_name not in OBJECT_NAMES:
@@ -529,17 +575,33 @@ def synthesize_episode(
     if intent not in INTENTS:
         raise ValueError(f"unknown intent {intent!r}; valid: {', '.join(INTENTS)}")
     rng = _rng(config.seed, subject.id, object_name, intent)
-    model = model or _GraspModel(subject.skeleton, object_name)
+    model = model or GraspScene(subject.skeleton, object_name)
     size = object_name.split("_")[1]
     options = list(_GRASPS_BY_SIZE[size])
     rng.shuffle(options)
-    grasp = None
+    # People orient the hand so that the grasp holds: a grasp and a starting
+    # wrist orientation are accepted together once the true (error-free)
+    # grasp can hold the object against gravity in that orientation, with
+    # the 20% friction margin of transfer (force-closure SOCP).
+    grasp, start_rot = None, None
     for grasp_type in [*options, "power"]:
-        grasp = _synthesize_grasp(model, subject.skeleton, object_name, grasp_type, rng)
+        offsets = _POWER_OFFSETS if grasp_type == "power" else ((0.0, 0.0),)
+        for offset in offsets:
+            grasp = _synthesize_grasp(model, subject.skeleton, object_name, grasp_type, rng, offset)
+            if grasp is None:
+                continue
+            for _ in range(_ORIENTATION_TRIES):
+                start_rot = _start_orientation(rng)
+                if _holds(model, grasp, start_rot.inv().apply(_GRAVITY)):
+                    break
+            else:
+                grasp = None
+            if grasp is not None:
+                break
         if grasp is not None:
             break
     if grasp is None:
-        raise RuntimeError(f"no grasp found for {subject.id} / {object_name}")
+        raise RuntimeError(f"no grasp that holds found for {subject.id} / {object_name}")
     observed_q, errors = _inject_errors(model, grasp, config, rng)
 
     # Observe the pose as noisy keypoints and retarget it, as for GRAB.
@@ -548,11 +610,6 @@ def synthesize_episode(
     noisy[0] = 0.0  # the wrist is the frame's origin
     fit = fit_joint_angles(subject.skeleton, noisy)
 
-    # Wrist motion: start above a table, palm between facing down and facing
-    # sideways, any heading.
-    start_rot = Rotation.from_rotvec([0, 0, rng.uniform(-np.pi, np.pi)]) * Rotation.from_rotvec(
-        [rng.uniform(-np.pi / 2, 0.0), 0, 0]
-    )
     start_pos = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.25, 0.35)])
     clean_pos, clean_quat = _wrist_motion(intent, start_pos, start_rot, config.frame_rate, rng)
     wrist_pos, wrist_quat = _add_wobble(clean_pos, clean_quat, config, rng)
@@ -594,7 +651,7 @@ def _synthesize_group(
 ) -> list[Episode | str]:
     """Episodes of one subject and object (one compiled model); errors as strings."""
     subject = make_subjects(config)[subject_index]
-    model = _GraspModel(subject.skeleton, object_name)
+    model = GraspScene(subject.skeleton, object_name)
     out: list[Episode | str] = []
     for intent in intents:
         try:

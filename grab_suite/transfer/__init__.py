@@ -24,6 +24,7 @@ from grab_suite.transfer.pipeline import (
     transfer_episode,
     transfer_episodes,
     transfer_key,
+    wrist_frame_loads,
 )
 
 __all__ = [
@@ -47,4 +48,5 @@ __all__ = [
     "transfer_episode",
     "transfer_episodes",
     "transfer_key",
+    "wrist_frame_loads",
 ]

@@ -79,9 +79,11 @@ class BalanceResult:
     """Outcome of balancing.
 
     Attributes:
-      feasible: Force closure had a solution at every iteration.
+      feasible: Force closure had a solution for the returned pose.
       reason: Why not, if not.
-      qpos: (20,) balanced finger angles.
+      qpos: (20,) balanced finger angles: of all poses the iterations
+        visited, the one whose MuJoCo forces matched its own force-closure
+        targets best.
       joint_torques: (20,) torques that hold the balanced grasp (no overgrip).
       target_forces: hand geom id -> force-closure normal force (N).
       achieved_forces: hand geom id -> MuJoCo normal force (N) at the end.
@@ -142,14 +144,11 @@ def balance_grasp(
 ) -> BalanceResult:
     """Runs Alg. 3.2 on an adapted grasp (wrist frame; ``wrench`` in that frame)."""
     q = np.array(qpos, dtype=float)
-    model = scene.physics.model
-    jacp = np.zeros((3, model.nv))
-    centre = None
-    torques = np.zeros(20)
-    targets: dict[int, float] = {}
-    converged = False
-    iteration = 0
+    jacp = np.zeros((3, scene.physics.model.nv))
+    best: BalanceResult | None = None
     for iteration in range(1, config.max_iterations + 1):
+        # Force closure and torques for the current pose, and how well
+        # MuJoCo's forces match them there: a self-consistent candidate.
         scene.set_state(q, object_pos, object_quat)
         centre = scene.physics.data.xipos[scene.object_body].copy()
         contacts = object_contacts(scene.physics, scene.object_geom, scene.hand_geoms)
@@ -158,15 +157,34 @@ def balance_grasp(
         ]
         closure = solve_force_closure(margin, centre, wrench)
         if not closure.feasible:
-            return BalanceResult(
-                False, closure.reason, q, torques, {}, {}, np.inf, iteration, False
-            )
+            if best is None:
+                return BalanceResult(
+                    False, closure.reason, q, np.zeros(20), {}, {}, np.inf, iteration, False
+                )
+            break  # the last moves lost a needed contact: keep the best so far
         torques = contact_joint_torques(scene.physics, contacts, closure.forces, scene.dofs)
-        targets = {}
+        targets: dict[int, float] = {}
         for contact, force in zip(contacts, closure.forces):
             targets[contact.hand_geom] = targets.get(contact.hand_geom, 0.0) + float(force[0])
+        achieved = mujoco_normal_forces(scene, q, torques, object_pos, object_quat)
+        error = max(
+            (
+                _error(achieved.get(g, 0.0), t, config)
+                for g, t in targets.items()
+                if scene.finger_of_geom(g) is not None
+            ),
+            default=0.0,
+        )
+        candidate = BalanceResult(
+            True, "", q.copy(), torques, targets, achieved, error, iteration, False
+        )
+        if best is None or error < best.max_force_error:
+            best = candidate
+        # Alg. 3.2's inner loop: each finger contact to its target force.
         q_start = q.copy()
-        for geom, target in targets.items():
+        for geom, target in sorted(
+            targets.items(), key=lambda item: -_error(achieved.get(item[0], 0.0), item[1], config)
+        ):
             finger = scene.finger_of_geom(geom)
             if finger is None:
                 continue  # palm: rigid with the wrist
@@ -174,25 +192,8 @@ def balance_grasp(
                 scene, q, torques, geom, finger, target, object_pos, object_quat, jacp, config
             )
         if np.linalg.norm(q - q_start) < config.pose_margin:
-            converged = True
-            break
-    achieved = mujoco_normal_forces(scene, q, torques, object_pos, object_quat)
-    finger_errors = [
-        _error(achieved.get(g, 0.0), t, config)
-        for g, t in targets.items()
-        if scene.finger_of_geom(g) is not None
-    ]
-    return BalanceResult(
-        feasible=True,
-        reason="",
-        qpos=q,
-        joint_torques=torques,
-        target_forces=targets,
-        achieved_forces=achieved,
-        max_force_error=max(finger_errors, default=0.0),
-        iterations=iteration,
-        converged=converged,
-    )
+            return dataclasses.replace(best, iterations=iteration, converged=True)
+    return dataclasses.replace(best, iterations=iteration)
 
 
 def _balance_contact(

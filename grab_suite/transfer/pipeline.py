@@ -54,6 +54,7 @@ __all__ = [
     "transfer_directory",
     "transfer_episode",
     "transfer_key",
+    "wrist_frame_loads",
 ]
 
 log = logging.getLogger(__name__)
@@ -73,14 +74,23 @@ class TransferConfig:
       overgrip: Friction margin of the force closure (thesis Sec. 4.2: 1.2).
       max_force_error: Largest relative error between a finger's MuJoCo
         contact force and its force-closure target for which a balanced grasp
-        is accepted (twice the balancing tolerance); worse ones are kept out
-        of task sets like infeasible ones.
+        is accepted. Balancing aims at 5% (``BalanceConfig.force_tolerance``)
+        and the metadata records what it reached; up to 25% is accepted here
+        because the static check below is the real test of a stand-up grasp.
+      static_check_s: The balanced grasp is then simulated this long on a
+        still wrist (wrist-frame apparent gravity, forces held); the issue's
+        acceptance test of balancing, applied to every episode.
+      static_drift_bound: Largest object drift (m) in that check: a tenth of
+        the 2 cm grasp-loss threshold. A grasp that balances to 5% can still
+        sit on an unstable equilibrium and creep off; those are kept out.
     """
 
     adaptation: AdaptationConfig = AdaptationConfig()
     balance: BalanceConfig = BalanceConfig()
     overgrip: float = DEFAULT_OVERGRIP
-    max_force_error: float = 0.1
+    max_force_error: float = 0.25
+    static_check_s: float = 1.0
+    static_drift_bound: float = 0.002
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.overgrip) and self.overgrip >= 1.0):
@@ -107,8 +117,8 @@ def is_usable(episode: Episode, key: str | None = None) -> bool:
     return key is None or episode.transfer_key == key
 
 
-def _wrist_frame_loads(episode: Episode, gravity: np.ndarray):
-    """Apparent gravity and angular acceleration at the first frame, in the wrist frame."""
+def wrist_frame_loads(episode: Episode, gravity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Apparent gravity g - a and angular acceleration at the first frame, in the wrist frame."""
     trajectory = episode_trajectory(episode)
     rot = quat_to_mat(trajectory.quaternion(trajectory.start))
     accel = trajectory.acceleration(trajectory.start)
@@ -117,14 +127,43 @@ def _wrist_frame_loads(episode: Episode, gravity: np.ndarray):
     return rot.T @ (gravity - accel), rot.T @ alpha
 
 
+def _static_drift(
+    scene: GraspScene, qpos: np.ndarray, forces: np.ndarray, episode: Episode, seconds: float
+) -> float:
+    """Object drift (m) after ``seconds`` with the forces held and the wrist still."""
+    scene.actuators.ctrl = forces
+    scene.set_state(qpos, episode.object_pos, episode.object_quat)
+    start = scene.physics.data.xpos[scene.object_body].copy()
+    for _ in range(round(seconds / scene.physics.model.opt.timestep)):
+        scene.physics.step()
+    return float(np.linalg.norm(scene.physics.data.xpos[scene.object_body] - start))
+
+
+def _rejected(
+    episode: Episode, key: str, info: dict[str, Any], reason: str, **extra: float
+) -> Episode:
+    """The episode marked infeasible, with the reason; its transfer fields cleared."""
+    info = {
+        **info,
+        **{k: float(v) for k, v in extra.items()},
+        "status": "infeasible",
+        "reason": reason,
+    }
+    return episode.replace(
+        corrected_qpos=None,
+        initial_joint_forces=None,
+        transfer_key=key,
+        metadata={**episode.metadata, "transfer": info},
+    )
+
+
 def transfer_episode(
     episode: Episode,
     config: TransferConfig = TransferConfig(),
     params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
 ) -> Episode:
     """Adapts, balances and overgrips one episode's grasp; returns the updated episode."""
-    t0 = time.perf_counter()
-    apparent_g, alpha = _wrist_frame_loads(episode, np.asarray(params.gravity))
+    apparent_g, alpha = wrist_frame_loads(episode, np.asarray(params.gravity))
     scene = GraspScene(episode.skeleton, episode.object_name, params=params, gravity=apparent_g)
     adaptation = adapt_pose(
         scene, episode.initial_qpos, episode.object_pos, episode.object_quat, config.adaptation
@@ -145,35 +184,29 @@ def transfer_episode(
     info: dict[str, Any] = {
         "adaptation": adaptation.actions,
         "fingers_in_contact_after": list(adaptation.fingers_in_contact),
-        "seconds": time.perf_counter() - t0,
         "overgrip": config.overgrip,
     }
     key = transfer_key(config, params)
     if not balanced.feasible:
-        info.update(status="infeasible", reason=balanced.reason)
-        return episode.replace(
-            corrected_qpos=None,
-            initial_joint_forces=None,
-            transfer_key=key,
-            metadata={**episode.metadata, "transfer": info},
-        )
+        return _rejected(episode, key, info, balanced.reason)
     if balanced.max_force_error > config.max_force_error:
-        info.update(
-            status="infeasible",
-            reason=f"unbalanced: a finger's MuJoCo contact force is "
-            f"{100 * balanced.max_force_error:.0f}% off its force-closure "
-            f"target (accepted: {100 * config.max_force_error:.0f}%)",
-            max_force_error=float(balanced.max_force_error),
+        reason = (
+            f"unbalanced: a finger's MuJoCo contact force is "
+            f"{100 * balanced.max_force_error:.0f}% off its force-closure target "
+            f"(accepted: {100 * config.max_force_error:.0f}%)"
         )
-        return episode.replace(
-            corrected_qpos=None,
-            initial_joint_forces=None,
-            transfer_key=key,
-            metadata={**episode.metadata, "transfer": info},
-        )
+        return _rejected(episode, key, info, reason, max_force_error=balanced.max_force_error)
     limits = scene.force_limits
-    forces = balanced.joint_torques
-    clipped = int(np.sum(np.abs(forces) > limits))
+    forces = np.clip(balanced.joint_torques, -limits, limits)
+    drift = _static_drift(scene, balanced.qpos, forces, episode, config.static_check_s)
+    if not drift <= config.static_drift_bound:
+        reason = (
+            f"unstable: the balanced grasp drifts {1e3 * drift:.1f} mm in "
+            f"{config.static_check_s:g} s on a still wrist (accepted: "
+            f"{1e3 * config.static_drift_bound:.1f} mm)"
+        )
+        return _rejected(episode, key, info, reason, max_force_error=balanced.max_force_error)
+    clipped = int(np.sum(np.abs(balanced.joint_torques) > limits))
     info.update(
         status="ok",
         reason="",
@@ -182,10 +215,11 @@ def transfer_episode(
         max_force_error=float(balanced.max_force_error),
         total_normal_force_N=float(sum(balanced.target_forces.values())),
         torques_clipped=clipped,
+        static_drift_m=float(drift),
     )
     return episode.replace(
         corrected_qpos=balanced.qpos,
-        initial_joint_forces=np.clip(forces, -limits, limits),
+        initial_joint_forces=forces,
         transfer_key=key,
         metadata={**episode.metadata, "transfer": info},
     )
@@ -198,12 +232,8 @@ def _transfer_one(
         return transfer_episode(episode, config, params)
     except Exception as e:  # one bad episode must not stop a batch; it is recorded
         log.warning("transfer of %s failed: %s", episode.id, e)
-        info = {"status": "infeasible", "reason": f"transfer error: {type(e).__name__}: {e}"}
-        return episode.replace(
-            corrected_qpos=None,
-            initial_joint_forces=None,
-            transfer_key=transfer_key(config, params),
-            metadata={**episode.metadata, "transfer": info},
+        return _rejected(
+            episode, transfer_key(config, params), {}, f"transfer error: {type(e).__name__}: {e}"
         )
 
 

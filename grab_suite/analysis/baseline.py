@@ -1,0 +1,405 @@
+"""The baseline stability study: initial grasp duration (thesis Sec. 4.2).
+
+Every usable episode is replayed along its wrist trajectory with its initial
+joint forces held constant (the task with zero residual; the "constant-force
+baseline"). The initial grasp duration (IGD) is how long the grasp holds,
+with "lost" as defined by :class:`grab_suite.tasks.GraspLoss` (object moved
+more than 2 cm or turned more than 30 deg relative to the wrist) - the same
+definition the tasks terminate on and every policy is evaluated with.
+
+``overgrips`` sweeps the overgrip: 1.2 (thesis Sec. 4.2) holds the
+transfer's forces as they are (transfer builds the 20% in as a friction
+margin); another value o holds them times o / 1.2, so 2.4 squeezes twice as
+hard. Mean stable
+duration against mean grip force over the sweep is the constant-force
+Pareto curve that a policy must beat: squeezing harder alone is not learning.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import os
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+from scipy import stats
+from tqdm import tqdm
+
+from grab_suite.data import Episode, load_episodes
+from grab_suite.transfer import DEFAULT_OVERGRIP, is_usable
+
+__all__ = [
+    "THESIS",
+    "BaselineRecord",
+    "correlation_table",
+    "run_baseline",
+    "summarize",
+    "write_baseline_report",
+]
+
+# The thesis's results (Sec. 4.2, Fig. 4.1, Table 4.1), for the report.
+THESIS = {
+    "n_episodes": 503,
+    "mean_relative_duration": 0.277,
+    "std_relative_duration": 0.35,
+    "fraction_held_to_end": 0.161,
+    "table_4_1": {
+        "episode_length_s": (-0.30, 5.80e-10, -0.52, 2.13e-36),
+        "max_linear_acceleration_m_s2": (-0.23, 1.13e-7, -0.27, 7.96e-10),
+        "max_angular_acceleration_rad_s2": (-0.14, 2.19e-3, 0.22, 7.68e-7),
+    },
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineRecord:
+    episode_id: str
+    object_name: str
+    subject: str
+    intent: str
+    source: str
+    overgrip: float
+    stable_duration_s: float
+    relative_duration: float
+    held_to_end: bool
+    n_initial_contacts: int
+    episode_length_s: float
+    max_linear_acceleration_m_s2: float
+    max_angular_acceleration_rad_s2: float
+    mean_grip_force_N: float
+
+
+def _run_object(episodes: list[Episode], overgrips: Sequence[float]) -> list[BaselineRecord]:
+    from grab_suite import suite
+
+    env = suite.load(
+        episodes[0].object_name,
+        "stabilize_constant_noslip",
+        task_kwargs={"episodes": episodes, "random": 0},
+    )
+    task = env.task
+    records = []
+    for episode in episodes:
+        for overgrip in overgrips:
+            task.select_episode(episode.id)
+            timestep = env.reset()
+            action = overgrip / DEFAULT_OVERGRIP * task.initial_joint_forces
+            limits = task.hand.force_limits
+            action = np.clip(action, -limits, limits)
+            while not timestep.last():
+                timestep = env.step(action)
+            m = task.episode_metrics
+            after = episode.metadata.get("transfer", {}).get("fingers_in_contact_after")
+            records.append(
+                BaselineRecord(
+                    episode_id=episode.id,
+                    object_name=episode.object_name,
+                    subject=episode.subject,
+                    intent=episode.intent,
+                    source=episode.source,
+                    overgrip=float(overgrip),
+                    stable_duration_s=m["stable_duration_s"],
+                    relative_duration=m["relative_duration"],
+                    held_to_end=m["held_to_end"],
+                    n_initial_contacts=len(after)
+                    if after is not None
+                    else int(np.sum(episode.fingers_in_contact)),
+                    episode_length_s=episode.duration_s,
+                    max_linear_acceleration_m_s2=float(
+                        episode.metadata.get("max_linear_acceleration_m_s2", np.nan)
+                    ),
+                    max_angular_acceleration_rad_s2=float(
+                        episode.metadata.get("max_angular_acceleration_rad_s2", np.nan)
+                    ),
+                    mean_grip_force_N=m["mean_grip_force_N"],
+                )
+            )
+    env.close()
+    return records
+
+
+def run_baseline(
+    source: str | os.PathLike[str] | None = None,
+    *,
+    split: str = "all",
+    overgrips: Sequence[float] = (DEFAULT_OVERGRIP,),
+    max_episodes: int | None = None,
+    workers: int = 1,
+    progress: bool = True,
+) -> list[BaselineRecord]:
+    """Holds each usable episode's initial forces (times each scale) and records its IGD.
+
+    Args:
+      source: Episode directory (None: the embedded set / $GRAB_SUITE_EPISODES).
+      split: "all", "train" or "test".
+      overgrips: Overgrips to hold (the sweep); forces scale by o / 1.2.
+      max_episodes: Keep only the first N usable episodes (by id), for quick runs.
+      workers: Processes (one object at a time each).
+      progress: Show a progress bar.
+    """
+    episodes = [e for e in load_episodes(source, split=split) if is_usable(e) and e.transferred]
+    if max_episodes is not None:
+        episodes = episodes[:max_episodes]
+    if not episodes:
+        raise ValueError("no transferred, usable episodes to run (run `grab-suite transfer`)")
+    groups: dict[str, list[Episode]] = collections.defaultdict(list)
+    for e in episodes:
+        groups[e.object_name].append(e)
+    bar = tqdm(total=len(episodes), desc="baseline", unit="ep", disable=not progress)
+    records: list[BaselineRecord] = []
+    if workers <= 1:
+        for group in groups.values():
+            records += _run_object(group, overgrips)
+            bar.update(len(group))
+    else:
+        with ProcessPoolExecutor(workers) as pool:
+            futures = {
+                pool.submit(_run_object, g, tuple(overgrips)): len(g) for g in groups.values()
+            }
+            for future, n in futures.items():
+                records += future.result()
+                bar.update(n)
+    bar.close()
+    return sorted(records, key=lambda r: (r.overgrip, r.episode_id))
+
+
+def summarize(records: Sequence[BaselineRecord]) -> dict[str, Any]:
+    rel = np.array([r.relative_duration for r in records])
+    return {
+        "n_episodes": len(records),
+        "mean_relative_duration": float(rel.mean()),
+        "std_relative_duration": float(rel.std()),
+        "fraction_held_to_end": float(np.mean([r.held_to_end for r in records])),
+        "mean_stable_duration_s": float(np.mean([r.stable_duration_s for r in records])),
+        "mean_grip_force_N": float(np.mean([r.mean_grip_force_N for r in records])),
+    }
+
+
+def correlation_table(records: Sequence[BaselineRecord]) -> dict[str, tuple[float, ...]]:
+    """Table 4.1: Pearson and Spearman (with p-values) of relative duration vs metrics."""
+    rel = np.array([r.relative_duration for r in records])
+    table = {}
+    for key in (
+        "episode_length_s",
+        "max_linear_acceleration_m_s2",
+        "max_angular_acceleration_rad_s2",
+    ):
+        x = np.array([getattr(r, key) for r in records])
+        if len(records) < 3 or np.ptp(x) == 0 or np.ptp(rel) == 0:
+            table[key] = (np.nan, np.nan, np.nan, np.nan)
+            continue
+        pearson = stats.pearsonr(x, rel)
+        spearman = stats.spearmanr(x, rel)
+        table[key] = (
+            float(pearson.statistic),
+            float(pearson.pvalue),
+            float(spearman.statistic),
+            float(spearman.pvalue),
+        )
+    return table
+
+
+def _plots(records: Sequence[BaselineRecord], sweep: dict[float, dict], out: str) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    dur = np.array([r.stable_duration_s for r in records])
+    length = np.array([r.episode_length_s for r in records])
+    rel = np.array([r.relative_duration for r in records])
+
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    bins = np.linspace(0, max(length.max(), 1e-3), 25)
+    ax[0].hist(length, bins=bins, alpha=0.5, label="episode length")
+    ax[0].hist(dur, bins=bins, alpha=0.7, label="stable duration")
+    ax[0].set(xlabel="duration (s)", ylabel="episodes", title="Fig. 4.1a")
+    ax[0].legend()
+    ax[1].hist(100 * rel, bins=np.linspace(0, 100, 11))
+    ax[1].set(xlabel="relative stable duration (%)", ylabel="episodes", title="Fig. 4.1b")
+    paths.append(_save(fig, out, "fig4_1_durations.png"))
+
+    fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
+    for a, key, label, title in (
+        (ax[0], "episode_length_s", "episode length (s)", "Fig. 4.2"),
+        (
+            ax[1],
+            "max_linear_acceleration_m_s2",
+            "max XYZ wrist acceleration (m/s$^2$)",
+            "Fig. 4.3a",
+        ),
+        (
+            ax[2],
+            "max_angular_acceleration_rad_s2",
+            "max angular wrist acceleration (rad/s$^2$)",
+            "Fig. 4.3b",
+        ),
+    ):
+        x = np.array([getattr(r, key) for r in records])
+        edges = np.linspace(np.nanmin(x), np.nanmax(x) + 1e-9, 11)
+        idx = np.clip(np.digitize(x, edges) - 1, 0, 9)
+        a.hist(x, bins=edges, alpha=0.5, label="episodes")
+        a.set(xlabel=label, ylabel="episodes", title=title)
+        twin = a.twinx()
+        means = [100 * rel[idx == i].mean() if np.any(idx == i) else np.nan for i in range(10)]
+        twin.plot(0.5 * (edges[1:] + edges[:-1]), means, "o-", color="C1")
+        twin.set_ylabel("mean relative stable duration (%)")
+    paths.append(_save(fig, out, "fig4_2_4_3_vs_length_acceleration.png"))
+
+    fig, ax = plt.subplots(2, 2, figsize=(12, 7))
+    for a, key, title in (
+        (ax[0, 0], "n_initial_contacts", "Fig. 4.4a: initial contacts"),
+        (ax[0, 1], "object_name", "Fig. 4.4b: object"),
+        (ax[1, 0], "subject", "Fig. 4.4c: subject"),
+        (ax[1, 1], "intent", "Fig. 4.4d: intent"),
+    ):
+        values = sorted({getattr(r, key) for r in records}, key=str)
+        counts = [sum(getattr(r, key) == v for r in records) for v in values]
+        metric = (
+            [
+                np.mean([r.stable_duration_s for r in records if getattr(r, key) == v])
+                for v in values
+            ]
+            if key == "intent"
+            else [
+                100 * np.mean([r.relative_duration for r in records if getattr(r, key) == v])
+                for v in values
+            ]
+        )
+        labels = [str(v) for v in values]
+        a.bar(labels, counts, alpha=0.5)
+        a.set(title=title, ylabel="episodes")
+        a.tick_params(axis="x", rotation=60)
+        twin = a.twinx()
+        twin.plot(labels, metric, "o", color="C1")
+        twin.set_ylabel(
+            "mean stable duration (s)" if key == "intent" else "mean relative duration (%)"
+        )
+    paths.append(_save(fig, out, "fig4_4_by_characteristic.png"))
+
+    if len(sweep) > 1:
+        fig, a = plt.subplots(figsize=(5.5, 4))
+        scales = sorted(sweep)
+        a.plot(
+            [sweep[s]["mean_grip_force_N"] for s in scales],
+            [sweep[s]["mean_stable_duration_s"] for s in scales],
+            "o-",
+        )
+        for s in scales:
+            a.annotate(
+                f"{s:g}", (sweep[s]["mean_grip_force_N"], sweep[s]["mean_stable_duration_s"])
+            )
+        a.set(
+            xlabel="mean grip force (N)",
+            ylabel="mean stable duration (s)",
+            title="Constant-force Pareto curve",
+        )
+        paths.append(_save(fig, out, "pareto_constant_force.png"))
+    return paths
+
+
+def _save(fig, out: str, name: str) -> str:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = os.path.join(out, name)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_baseline_report(records: Sequence[BaselineRecord], out: str | os.PathLike[str]) -> str:
+    """Writes baseline.json, report.md and the figures into ``out``; returns report.md's path."""
+    from grab_suite.experiment import write_json_atomic
+
+    out = os.fspath(out)
+    os.makedirs(out, exist_ok=True)
+    scales = sorted({r.overgrip for r in records})
+    main_scale = DEFAULT_OVERGRIP if DEFAULT_OVERGRIP in scales else scales[0]
+    main = [r for r in records if r.overgrip == main_scale]
+    sweep = {s: summarize([r for r in records if r.overgrip == s]) for s in scales}
+    summary = summarize(main)
+    summary["overgrip"] = main_scale
+    summary["mean_grip_force_N_by_overgrip"] = {
+        f"{s:g}": v["mean_grip_force_N"] for s, v in sweep.items()
+    }
+    summary["sweep"] = {f"{s:g}": v for s, v in sweep.items()}
+    table = correlation_table(main)
+    sources = sorted({r.source for r in main})
+    write_json_atomic(
+        os.path.join(out, "baseline.json"),
+        {
+            "summary": summary,
+            "table_4_1": {
+                k: dict(zip(("pearson_r", "pearson_p", "spearman_r", "spearman_p"), v))
+                for k, v in table.items()
+            },
+            "sources": sources,
+            "records": [dataclasses.asdict(r) for r in records],
+        },
+    )
+    figures = _plots(main, sweep, out)
+    synthetic = sources != ["grab"]
+    lines = [
+        "# Baseline: initial grasp duration (constant joint forces)",
+        "",
+        (
+            "**Data: "
+            + ", ".join(sources)
+            + ".** "
+            + (
+                "These are synthetic episodes, not GRAB: the numbers show what the pipeline does, "
+                "not what human grasps do."
+                if synthetic
+                else "Converted GRAB episodes."
+            )
+        ),
+        "",
+        "Grasp lost: object moved > 2 cm or turned > 30 deg relative to the wrist.",
+        "",
+        "| | ours | thesis |",
+        "|---|---|---|",
+        f"| episodes | {summary['n_episodes']} | {THESIS['n_episodes']} |",
+        f"| relative IGD (mean ± SD) | {100 * summary['mean_relative_duration']:.1f}% ± "
+        f"{100 * summary['std_relative_duration']:.1f}% | 27.7% ± 35% |",
+        f"| held to the end | {100 * summary['fraction_held_to_end']:.1f}% | 16.1% |",
+        f"| mean stable duration | {summary['mean_stable_duration_s']:.2f} s | - |",
+        f"| mean grip force | {summary['mean_grip_force_N']:.1f} N | - |",
+        "",
+        "## Table 4.1: correlation with relative stable duration",
+        "",
+        "| metric | Pearson r (p) | Spearman r (p) | thesis Pearson (p) | thesis Spearman (p) |",
+        "|---|---|---|---|---|",
+    ]
+    for key, (pr, pp, sr, sp) in table.items():
+        t = THESIS["table_4_1"][key]
+        lines.append(
+            f"| {key} | {pr:.2f} ({pp:.2g}) | {sr:.2f} ({sp:.2g}) | "
+            f"{t[0]:.2f} ({t[1]:.2g}) | {t[2]:.2f} ({t[3]:.2g}) |"
+        )
+    if len(scales) > 1:
+        lines += [
+            "",
+            "## Constant-force sweep (Pareto curve)",
+            "",
+            "| overgrip | mean grip force (N) | mean stable duration (s) | held to end |",
+            "|---|---|---|---|",
+        ]
+        for s in scales:
+            v = sweep[s]
+            lines.append(
+                f"| {s:g} | {v['mean_grip_force_N']:.1f} | "
+                f"{v['mean_stable_duration_s']:.2f} | "
+                f"{100 * v['fraction_held_to_end']:.0f}% |"
+            )
+    lines += [""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figures] + [""]
+    path = os.path.join(out, "report.md")
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write("\n".join(lines))
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,117 @@
+"""Transfer: balanced grasps stand, forces match targets, infeasible ones are kept out."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from grab_suite import physics_defaults, suite
+from grab_suite.data import load_episodes, write_episode_dir
+from grab_suite.scene import GraspScene
+from grab_suite.transfer import (
+    TransferConfig,
+    external_wrench,
+    is_usable,
+    object_contacts,
+    solve_force_closure,
+    transfer_directory,
+    transfer_episode,
+    transfer_key,
+    wrist_frame_loads,
+)
+from grab_suite.transfer.balancing import mujoco_normal_forces
+
+# Drift bound of a balanced grasp on a still wrist over 1 s (m): 2 mm, a
+# tenth of the 2 cm grasp-loss threshold.
+DRIFT_BOUND = 0.002
+
+
+def _first_ok(object_name, max_force_error=1.0):
+    for episode in load_episodes(objects=[object_name]):
+        info = episode.metadata.get("transfer", {})
+        if info.get("status") == "ok" and info["max_force_error"] <= max_force_error:
+            return episode
+    pytest.fail(f"no transferred episode of {object_name} in the embedded set")
+
+
+@pytest.mark.parametrize("object_name", ["cube_medium", "sphere_medium", "cylinder_medium"])
+def test_balanced_grasp_holds_for_one_second(object_name):
+    # An episode whose balancing reports a 5% match (the issue's bound).
+    episode = _first_ok(object_name, max_force_error=0.05)
+    gravity, _ = wrist_frame_loads(episode, np.asarray(physics_defaults.DEFAULT.gravity))
+    scene = GraspScene(episode.skeleton, object_name, gravity=gravity)
+    # MuJoCo's contact forces match force closure's targets within 5% (the
+    # targets recomputed here from the stored pose, with the 20% margin).
+    scene.set_state(episode.corrected_qpos, episode.object_pos, episode.object_quat)
+    contacts = object_contacts(scene.physics, scene.object_geom, scene.hand_geoms)
+    margin = [dataclasses.replace(c, friction=c.friction / 1.2) for c in contacts]
+    mass = float(scene.physics.model.body_mass[scene.object_body])
+    centre = scene.physics.data.xipos[scene.object_body]
+    closure = solve_force_closure(
+        margin, centre, external_wrench(mass, np.zeros((3, 3)), gravity, np.zeros(3), np.zeros(3))
+    )
+    assert closure.feasible
+    targets = {}
+    for c, f in zip(contacts, closure.forces):
+        targets[c.hand_geom] = targets.get(c.hand_geom, 0.0) + f[0]
+    achieved = mujoco_normal_forces(
+        scene,
+        episode.corrected_qpos,
+        episode.initial_joint_forces,
+        episode.object_pos,
+        episode.object_quat,
+    )
+    for geom, target in targets.items():
+        if scene.finger_of_geom(geom) is not None and target > 0.05:
+            assert achieved.get(geom, 0.0) == pytest.approx(target, rel=0.05), geom
+    assert episode.metadata["transfer"]["max_force_error"] <= 0.05
+    # The grasp stands: 1 s with the forces held, object drift under the bound.
+    scene.actuators.ctrl = episode.initial_joint_forces
+    scene.set_state(episode.corrected_qpos, episode.object_pos, episode.object_quat)
+    start = scene.physics.data.xpos[scene.object_body].copy()
+    for _ in range(1000):
+        scene.physics.step()
+    drift = np.linalg.norm(scene.physics.data.xpos[scene.object_body] - start)
+    assert drift < DRIFT_BOUND
+
+
+def test_infeasible_grasp_is_reported_and_kept_out(tmp_path):
+    episode = _first_ok("sphere_small")
+    away = episode.replace(id="away", object_pos=episode.object_pos + [0, 0, -0.3])
+    result = transfer_episode(away)
+    info = result.metadata["transfer"]
+    assert info["status"] == "infeasible" and "no contacts" in info["reason"]
+    assert result.corrected_qpos is None and result.initial_joint_forces is None
+    assert not is_usable(result)
+    env = suite.load(
+        "sphere_small", "stabilize_constant", task_kwargs={"episodes": [result, episode]}
+    )
+    assert [e.id for e in env.task.episodes] == [episode.id]
+
+
+def test_transfer_is_cached_by_key(tmp_path):
+    episodes = [
+        e.replace(corrected_qpos=None, initial_joint_forces=None, transfer_key="")
+        for e in load_episodes(objects=["pyramid_small"])[:2]
+    ]
+    write_episode_dir(tmp_path, episodes)
+    first = transfer_directory(tmp_path, progress=False)
+    assert first["n_transferred"] == 2 and first["n_cached"] == 0
+    second = transfer_directory(tmp_path, progress=False)
+    assert second["n_transferred"] == 0 and second["n_cached"] == 2
+    assert {e.transfer_key for e in load_episodes(tmp_path)} == {transfer_key()}
+    other = dataclasses.replace(physics_defaults.DEFAULT, solref=(0.02, 1.0))
+    assert transfer_key(TransferConfig(), other) != transfer_key()
+    assert transfer_key(TransferConfig(overgrip=1.5)) != transfer_key()
+
+
+def test_embedded_set_is_transferred():
+    episodes = load_episodes()
+    statuses = [e.metadata.get("transfer", {}).get("status") for e in episodes]
+    assert set(statuses) <= {"ok", "infeasible"} and statuses.count("ok") >= 120
+    assert all(e.transfer_key == transfer_key() for e in episodes)
+    for e in episodes:
+        if e.metadata["transfer"]["status"] == "ok":
+            assert e.transferred
+        else:
+            assert e.metadata["transfer"]["reason"]
