@@ -7,6 +7,7 @@ throwaway venv must import ``grab_suite.tasks`` and read an asset.
 import importlib.util
 import json
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -44,6 +45,13 @@ def test_no_generic_top_level_names():
 
 @pytest.mark.slow
 def test_wheel_installs_into_a_throwaway_venv(tmp_path):
+    # Build from a clean copy: setuptools writes build/ into the source tree,
+    # and stale files there would leak into the wheel.
+    source = tmp_path / "src"
+    ignore = shutil.ignore_patterns(
+        ".venv", ".git", "build", "dist", "*.egg-info", "reports", "__pycache__", ".*cache"
+    )
+    shutil.copytree(REPO, source, ignore=ignore)
     wheel_dir = tmp_path / "wheels"
     subprocess.run(
         [
@@ -56,7 +64,7 @@ def test_wheel_installs_into_a_throwaway_venv(tmp_path):
             "-q",
             "-w",
             str(wheel_dir),
-            str(REPO),
+            str(source),
         ],
         check=True,
     )
@@ -89,3 +97,9 @@ def test_wheel_installs_into_a_throwaway_venv(tmp_path):
     assert Path(result["tasks"]).is_relative_to(venv)
     assert result["tasks"].endswith(os.path.join("grab_suite", "tasks", "__init__.py"))
     assert result["skeleton"] == "default_adult_right"
+    # The embedded episodes travel in the wheel, exactly the tracked ones.
+    import zipfile
+
+    names = zipfile.ZipFile(wheel).namelist()
+    shipped = [n for n in names if n.startswith("grab_suite/mjcf_assets/episodes/episodes/")]
+    assert len(shipped) == len(list((REPO / "mjcf_assets" / "episodes" / "episodes").glob("*.npz")))
