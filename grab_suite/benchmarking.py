@@ -15,7 +15,7 @@ import numpy as np
 
 from grab_suite import suite
 
-__all__ = ["StepThroughput", "step_throughput"]
+__all__ = ["PredictionCost", "StepThroughput", "prediction_cost", "step_throughput"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,3 +97,75 @@ def step_throughput(
         env_steps_per_s=n_steps / env_best,
         reset_ms=1e3 * reset_best,
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class PredictionCost:
+    """One slip prediction (branch of ``horizon`` steps) against ``horizon`` raw mj_steps."""
+
+    horizon: int
+    prediction_s: float
+    reference_loop_s: float
+    raw_steps_s: float
+
+    @property
+    def ratio(self) -> float:
+        """Prediction time over the time of the same number of raw mj_steps (goal <= 1.2)."""
+        return self.prediction_s / self.raw_steps_s
+
+
+def prediction_cost(horizon: int = 100, *, repeats: int = 5) -> PredictionCost:
+    """Times ``SlipPredictor.predict`` against ``horizon`` raw ``mj_step`` calls.
+
+    The model is a transferred embedded grasp (sphere_medium) with 15 distance
+    sensors; the raw steps run on a copy of the same state.
+    """
+    from dm_control import mjcf
+
+    from grab_suite import physics_defaults
+    from grab_suite.data import load_episodes
+    from grab_suite.entities import CapsuleHand, GraspArena, make_prop
+    from grab_suite.observables.prediction import SlipPredictor
+
+    episode = next(e for e in load_episodes(objects=["sphere_medium"]) if e.transferred)
+    hand, prop, arena = CapsuleHand(episode.skeleton), make_prop("sphere_medium"), GraspArena()
+    arena.add_free_entity(hand)
+    arena.add_free_entity(prop)
+    target = arena.mjcf_model.worldbody.add("body", name="target", mocap=True)
+    arena.mjcf_model.equality.add(
+        "weld", body1=target, body2=hand.root_body, relpose=[0, 0, 0, 1, 0, 0, 0]
+    )
+    sensors = [
+        arena.mjcf_model.sensor.add("distance", geom1=g, geom2=prop.geom, cutoff=0.01)
+        for g in hand.contact_geoms
+    ]
+    physics_defaults.configure(arena.mjcf_model)
+    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    hand.set_pose(physics, position=[0, 0, 0.3])
+    physics.bind(target).mocap_pos = [0, 0, 0.3]
+    physics.bind(hand.joints).qpos = episode.corrected_qpos
+    prop.set_pose(
+        physics, position=np.array([0, 0, 0.3]) + episode.object_pos, quaternion=episode.object_quat
+    )
+    physics.bind(hand.actuators).ctrl = episode.initial_joint_forces
+    physics.step()
+    model, data = physics.model.ptr, physics.data.ptr
+    ids = np.array([physics.bind(s).element_id for s in sensors])
+    predictor = SlipPredictor(model, ids, horizon=horizon)
+    pos = np.tile(data.mocap_pos, (horizon, 1, 1))
+    quat = np.tile(data.mocap_quat, (horizon, 1, 1))
+    ctrl = np.array(data.ctrl)
+    best_pred, best_ref, best_raw = np.inf, np.inf, np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        predictor.predict(data, ctrl, pos, quat)
+        best_pred = min(best_pred, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        predictor.reference_distances(data, ctrl, pos, quat)
+        best_ref = min(best_ref, time.perf_counter() - t0)
+        scratch = mujoco.MjData(model)
+        mujoco.mj_copyData(scratch, model, data)
+        t0 = time.perf_counter()
+        mujoco.mj_step(model, scratch, nstep=horizon)
+        best_raw = min(best_raw, time.perf_counter() - t0)
+    return PredictionCost(horizon, best_pred, best_ref, best_raw)

@@ -30,7 +30,7 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from grab_suite.benchmarking import step_throughput
+    from grab_suite.benchmarking import prediction_cost, step_throughput
 
     r = step_throughput(args.domain, args.task, n_steps=args.steps, repeats=args.repeats)
     print(f"model: {r.domain}/{r.task}, {r.substeps} substeps per env step")
@@ -41,6 +41,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     )
     print(f"ratio env/raw: {r.ratio:.3f}")
     print(f"reset: {r.reset_ms:.1f} ms")
+    p = prediction_cost(args.horizon)
+    print(
+        f"slip prediction, horizon {p.horizon}: {1e3 * p.prediction_s:.2f} ms; "
+        f"{p.horizon} raw mj_steps {1e3 * p.raw_steps_s:.2f} ms; ratio {p.ratio:.2f} "
+        f"(Python mj_step reference: {1e3 * p.reference_loop_s:.2f} ms)"
+    )
     return 0
 
 
@@ -204,6 +210,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--task", default="stabilize_constant_noslip")
     p.add_argument("--steps", type=int, default=500, help="control steps per timed run")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--horizon", type=int, default=100, help="slip prediction horizon (steps)")
     p.set_defaults(fn=_cmd_bench)
 
     p = sub.add_parser(
