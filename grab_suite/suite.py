@@ -6,8 +6,8 @@
 Domains are the 12 convex GRAB objects (``{cube,cylinder,sphere,pyramid}_
 {small,medium,large}``) plus ``all``, which draws the object per episode.
 Each domain has the four tasks of ``TASK_NAMES``. The ``_noslip`` variants
-drop the slip-prediction observables (which arrive with the observables
-issue; until then both variants observe the same values).
+drop the slip-prediction observable (preset ``no_slip``, 146 values; the
+others use ``full``, the 161 values of thesis Table 3.3).
 
 Episodes come from the embedded synthetic set, or from a directory of
 converted GRAB episodes (``task_kwargs={'episodes': PATH}`` or the
@@ -29,6 +29,7 @@ from dm_control.utils import containers
 from grab_suite import physics_defaults
 from grab_suite.data import Episode, load_episodes
 from grab_suite.entities import PROP_SIZES, make_prop
+from grab_suite.observables.presets import ObservationSettings
 from grab_suite.tasks import DEFAULT_CONTROL_TIMESTEP, make_task
 from grab_suite.transfer import is_usable
 
@@ -67,10 +68,12 @@ def _build(
     intents: Sequence[str] | None = None,
     control_timestep: float = DEFAULT_CONTROL_TIMESTEP,
     physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
+    observation_settings: str | ObservationSettings | None = None,
     environment_kwargs: Mapping[str, Any] | None = None,
 ) -> composer.Environment:
     """The one place where a named task is wired (STYLE.md lesson 4)."""
-    del slip  # Slip observables arrive with the observables issue.
+    if observation_settings is None:
+        observation_settings = "full" if slip else "no_slip"
     objects = list(OBJECT_DOMAINS) if domain == "all" else [domain]
     if episodes is None or isinstance(episodes, (str, os.PathLike)):
         chosen = load_episodes(episodes, split=split, objects=objects, intents=intents)
@@ -93,6 +96,7 @@ def _build(
         reward=reward,
         control_timestep=control_timestep,
         physics_params=physics_params,
+        observation_settings=observation_settings,
     )
     kwargs: dict[str, Any] = {"strip_singleton_obs_buffer_dim": True}
     kwargs.update(environment_kwargs or {})
@@ -158,8 +162,10 @@ def load(
       task_kwargs: Task options: ``random`` (seed or RandomState, as in
         dm_control's suite), ``split`` (``all``/``train``/``test``),
         ``episodes`` (a directory of episodes, or a list of ``Episode``),
-        ``intents`` (GRAB intents to keep), ``control_timestep`` (s) and
-        ``physics_params`` (a ``PhysicsParameters``).
+        ``intents`` (GRAB intents to keep), ``control_timestep`` (s),
+        ``physics_params`` (a ``PhysicsParameters``) and
+        ``observation_settings`` (``full``/``no_slip``/``proprio_only`` or an
+        ``ObservationSettings``; default by task name).
       environment_kwargs: Passed on to ``composer.Environment``.
 
     Raises:

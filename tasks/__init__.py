@@ -12,6 +12,7 @@ from collections.abc import Mapping, Sequence
 from grab_suite.tasks.grasp_stability import (
     DEFAULT_CONTROL_TIMESTEP,
     DEFAULT_GRIP_FRACTION,
+    DEFAULT_SLIP_HORIZON,
     REWARDS,
     GraspLoss,
     GraspStability,
@@ -24,10 +25,12 @@ from grab_suite.tasks.stand_in_grasp import StandInGrasp, close_fingers, stand_i
 from grab_suite import physics_defaults
 from grab_suite.data import Episode
 from grab_suite.entities import CapsuleHand, GraspArena, HandSkeleton, Prop
+from grab_suite.observables.presets import ObservationSettings
 
 __all__ = [
     "DEFAULT_CONTROL_TIMESTEP",
     "DEFAULT_GRIP_FRACTION",
+    "DEFAULT_SLIP_HORIZON",
     "REWARDS",
     "GraspLoss",
     "GraspStability",
@@ -50,6 +53,8 @@ def make_task(
     control_timestep: float = DEFAULT_CONTROL_TIMESTEP,
     grasp_loss: GraspLoss | None = None,
     physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
+    observation_settings: str | ObservationSettings = "full",
+    slip_horizon: int = DEFAULT_SLIP_HORIZON,
 ) -> GraspStability:
     """Builds a GraspStability task around any prop(s).
 
@@ -65,6 +70,8 @@ def make_task(
       control_timestep: Seconds per agent step.
       grasp_loss: Grasp-loss criterion; ``GraspLoss()`` if None.
       physics_params: Physics and contact parameters for the whole model.
+      observation_settings: Preset name or ``ObservationSettings`` (Table 3.3).
+      slip_horizon: Physics steps the slip prediction looks ahead.
     """
     if isinstance(prop, Prop):
         props = {prop.mjcf_model.model: prop}
@@ -95,4 +102,6 @@ def make_task(
         control_timestep=control_timestep,
         grasp_loss=GraspLoss() if grasp_loss is None else grasp_loss,
         physics_params=physics_params,
+        observation_settings=observation_settings,
+        slip_horizon=slip_horizon,
     )

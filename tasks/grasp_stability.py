@@ -43,6 +43,9 @@ from grab_suite import physics_defaults
 from grab_suite.data import Episode, episode_trajectory
 from grab_suite.entities import CapsuleHand, GraspArena, Prop
 from grab_suite.geometry import quat_to_mat
+from grab_suite.observables import SlipDetectorConfig
+from grab_suite.observables import presets as obs_presets
+from grab_suite.observables.prediction import SlipPredictor
 
 __all__ = [
     "DEFAULT_CONTROL_TIMESTEP",
@@ -66,6 +69,13 @@ DEFAULT_CONTROL_TIMESTEP = 0.01
 DEFAULT_GRIP_FRACTION = 0.03
 
 REWARDS = ("constant", "exponential")
+
+# Slip prediction horizon in physics steps: 100 ms, the human frictional grip
+# response time (thesis Sec. 1.1): what a reflex could still act on.
+DEFAULT_SLIP_HORIZON = 100
+# Distance sensors report at most this (m): beyond it a segment is simply
+# out of contact for the slip detector.
+_DISTANCE_CUTOFF = 0.01
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,6 +150,12 @@ def untransferred_joint_forces(
     return torques
 
 
+def _configure(obs: observable.Observable, options: Mapping[str, object]) -> None:
+    """Applies one entry of ``presets.make_options`` to an observable."""
+    for key, value in options.items():
+        setattr(obs, key, value)
+
+
 def _relative_pose(physics: mjcf.Physics, wrist, obj) -> tuple[np.ndarray, np.ndarray]:
     """Object position and rotation matrix in the wrist frame."""
     w, o = physics.bind(wrist), physics.bind(obj)
@@ -172,6 +188,9 @@ class GraspStability(composer.Task):
         control_timestep: float = DEFAULT_CONTROL_TIMESTEP,
         grasp_loss: GraspLoss = GraspLoss(),
         physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
+        observation_settings: str | obs_presets.ObservationSettings = "full",
+        slip_horizon: int = DEFAULT_SLIP_HORIZON,
+        slip_detector: SlipDetectorConfig = SlipDetectorConfig(),
     ) -> None:
         """Wires the entities into a task.
 
@@ -185,6 +204,10 @@ class GraspStability(composer.Task):
             timestep.
           grasp_loss: The grasp-loss criterion that terminates episodes.
           physics_params: Contact parameters applied to the whole model.
+          observation_settings: A preset name (``full``, ``no_slip``,
+            ``proprio_only``) or ``ObservationSettings`` (thesis Table 3.3).
+          slip_horizon: Physics steps the slip prediction looks ahead.
+          slip_detector: Window and threshold of the zero-crossing detector.
         """
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; valid: {', '.join(REWARDS)}")
@@ -234,10 +257,42 @@ class GraspStability(composer.Task):
             relpose=[0, 0, 0, 1, 0, 0, 0],
             solref=physics_params.weld_solref,
         )
+        # Per contact segment: the strongest contact with the object (found,
+        # force in the contact frame, position in the world) and the signed
+        # segment-object distance for the slip detector. Their geom2 follows
+        # the prop when it changes.
+        self._contact_sensors = [
+            arena.mjcf_model.sensor.add(
+                "contact",
+                name=f"contact_{i}",
+                geom1=g,
+                geom2=self._prop.geom,
+                num=1,
+                data="found force pos",
+                reduce="maxforce",
+            )
+            for i, g in enumerate(self._hand.contact_geoms)
+        ]
+        self._distance_sensors = [
+            arena.mjcf_model.sensor.add(
+                "distance",
+                name=f"distance_{i}",
+                geom1=g,
+                geom2=self._prop.geom,
+                cutoff=_DISTANCE_CUTOFF,
+            )
+            for i, g in enumerate(self._hand.contact_geoms)
+        ]
         physics_defaults.configure(arena.mjcf_model, physics_params)
         self.set_timesteps(
             control_timestep=control_timestep, physics_timestep=physics_params.timestep
         )
+        self._observation_settings = obs_presets.resolve(observation_settings)
+        if slip_horizon < 2:
+            raise ValueError(f"slip_horizon must be at least 2 steps, got {slip_horizon}")
+        self._slip_horizon = int(slip_horizon)
+        self._slip_detector = slip_detector
+        self._predictor: SlipPredictor | None = None
 
         self._initial_rel_pos = np.zeros(3)
         self._initial_rel_mat = np.eye(3)
@@ -247,19 +302,35 @@ class GraspStability(composer.Task):
         self._object_geom_id = -1
         self._force_cache = (float("nan"), 0.0)
 
-        for hand in self._hands.values():
-            for obs in hand.observables.as_dict().values():
-                obs.enabled = True
+        # Privileged signals (not policy inputs, off unless enabled by hand).
         self._task_observables = {
             "object_position_in_wrist": observable.Generic(self._object_position_in_wrist),
             "hand_object_force": observable.Generic(
                 lambda physics: np.array([self._normal_force(physics)])
             ),
+            # Contact position in the segment's body frame (origin at the
+            # segment's proximal joint, axes of the hand at rest), zeros
+            # without contact.
+            "contact_position": observable.Generic(self._contact_positions),
+            # Normal force of the segment's strongest object contact (N).
+            "contact_normal_force": observable.Generic(self._contact_normal_forces),
+            # Normalised time to predicted slip per segment (1 = none within
+            # the horizon), from a branch of the simulation.
+            "slip_prediction": observable.Generic(self._slip_prediction),
         }
         for obs in self._task_observables.values():
-            obs.enabled = True
-            # Once per control step, at its end, not after every substep.
-            obs.update_interval = round(n_sub)
+            obs.enabled = False
+            obs.update_interval = round(n_sub)  # once per control step, at its end
+        options = obs_presets.make_options(self._observation_settings, round(n_sub))
+        for hand in self._hands.values():
+            # Observation keys are "<hand model name>/<observable>"; an
+            # unattached hand's own keys carry no prefix yet.
+            prefix = hand.mjcf_model.model
+            for name, obs in hand.observables.as_dict(fully_qualified=False).items():
+                _configure(obs, options.get(f"{prefix}/{name}", {"enabled": False}))
+        for name, obs in self._task_observables.items():
+            if name in options:
+                _configure(obs, options[name])
 
     # -- Properties ---------------------------------------------------------
 
@@ -300,6 +371,35 @@ class GraspStability(composer.Task):
     def _object_position_in_wrist(self, physics: mjcf.Physics) -> np.ndarray:
         # Object position in the wrist frame (m).
         return _relative_pose(physics, self._hand.root_body, self._prop.body)[0]
+
+    def _contact_readings(self, physics: mjcf.Physics) -> np.ndarray:
+        # (15, 7): found, force (contact frame, normal first), position (world);
+        # computed by MuJoCo's contact sensors in the step's constraint stage.
+        return np.asarray(physics.bind(self._contact_sensors).sensordata).reshape(-1, 7)
+
+    def _contact_positions(self, physics: mjcf.Physics) -> np.ndarray:
+        readings = self._contact_readings(physics)
+        bodies = physics.bind([g.parent for g in self._hand.contact_geoms])
+        rot = bodies.xmat.reshape(-1, 3, 3)
+        local = np.einsum("nji,nj->ni", rot, readings[:, 4:7] - bodies.xpos)
+        return np.where(readings[:, :1] > 0, local, 0.0)
+
+    def _contact_normal_forces(self, physics: mjcf.Physics) -> np.ndarray:
+        readings = self._contact_readings(physics)
+        return np.where(readings[:, 0] > 0, readings[:, 1], 0.0)
+
+    def _slip_prediction(self, physics: mjcf.Physics) -> np.ndarray:
+        if self._predictor is None:
+            return np.ones(len(self._distance_sensors))
+        plan = self._plan(self._episode)
+        h = self._slip_horizon
+        index = np.minimum(self._step_index + 1 + np.arange(h), len(plan.wrist_pos) - 1)
+        return self._predictor.predict(
+            physics.data.ptr,
+            np.array(physics.data.ctrl),
+            plan.wrist_pos[index][:, None, :],
+            plan.wrist_quat[index][:, None, :],
+        )
 
     def _normal_force(self, physics: mjcf.Physics) -> float:
         # Solved once per physics state (keyed on time), then cached.
@@ -361,10 +461,15 @@ class GraspStability(composer.Task):
             self._arena.add_free_entity(hand)
             self._weld.body2 = hand.root_body
             self._hand = hand
+            for i, geom in enumerate(hand.contact_geoms):
+                self._contact_sensors[i].geom1 = geom
+                self._distance_sensors[i].geom1 = geom
         if prop is not self._prop:
             self._prop.detach()
             self._arena.add_free_entity(prop)
             self._prop = prop
+            for sensor in (*self._contact_sensors, *self._distance_sensors):
+                sensor.geom2 = prop.geom
         self._episode = episode
 
     def after_compile(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
@@ -373,6 +478,12 @@ class GraspStability(composer.Task):
         )
         self._object_geom_id = int(physics.bind(self._prop.geom).element_id)
         self._force_cache = (float("nan"), 0.0)
+        self._predictor = SlipPredictor(
+            physics.model.ptr,
+            np.array([physics.bind(s).element_id for s in self._distance_sensors]),
+            horizon=self._slip_horizon,
+            config=self._slip_detector,
+        )
 
     def initialize_episode(
         self, physics: mjcf.Physics, random_state: np.random.RandomState

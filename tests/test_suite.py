@@ -86,11 +86,12 @@ def test_same_seed_same_episodes_different_seed_different():
         out = []
         for _ in range(2):
             timestep = env.reset()
-            obs = [timestep.observation["object_position_in_wrist"].copy()]
+            obs = [timestep.observation["capsule_hand/joints_pos"].copy()]
             name = env.task.episode.id
             for _ in range(20):
                 timestep = env.step(env.task.initial_joint_forces)
-                obs.append(timestep.observation["object_position_in_wrist"].copy())
+                obs.append(timestep.observation["capsule_hand/joints_pos"].copy())
+                obs.append(timestep.observation["contact_normal_force"].copy())
                 obs.append(np.array([timestep.reward]))
                 if timestep.last():
                     break

@@ -231,7 +231,17 @@ class CapsuleHand(composer.Entity):
             affinity |= physics_defaults.HAND_COLLISION_BIT
         collision = dict(contype=physics_defaults.HAND_COLLISION_BIT, conaffinity=affinity)
         self._root_body = root.worldbody.add("body", name=_ROOT_BODY)
-        self._root_body.add("site", name="wrist", size=[0.004], rgba=[0.6, 0.2, 0.8, 1])
+        self._wrist_site = self._root_body.add(
+            "site", name="wrist", size=[0.004], rgba=[0.6, 0.2, 0.8, 1]
+        )
+        # Wrist velocities measured on the hand (not copied from the mocap
+        # target), in the world frame.
+        self._wrist_linvel = root.sensor.add(
+            "framelinvel", name="wrist_linvel", objtype="site", objname=self._wrist_site
+        )
+        self._wrist_angvel = root.sensor.add(
+            "frameangvel", name="wrist_angvel", objtype="site", objname=self._wrist_site
+        )
         self._palm_geom = self._root_body.add(
             "geom",
             name=_PALM_GEOM,
@@ -338,6 +348,18 @@ class CapsuleHand(composer.Entity):
         return self._palm_geom
 
     @property
+    def wrist_site(self) -> mjcf.Element:
+        return self._wrist_site
+
+    @property
+    def wrist_linear_velocity_sensor(self) -> mjcf.Element:
+        return self._wrist_linvel
+
+    @property
+    def wrist_angular_velocity_sensor(self) -> mjcf.Element:
+        return self._wrist_angvel
+
+    @property
     def joints(self) -> tuple[mjcf.Element, ...]:
         """The 20 hinge joints, ordered as ``JOINT_NAMES``."""
         return self._joints
@@ -435,6 +457,16 @@ class CapsuleHandObservables(composer.Observables):
     def joints_torque(self) -> observable.MJCFFeature:
         """Motor torques applied at the last step (20, N*m): the previous joint forces."""
         return observable.MJCFFeature("force", self._entity.actuators)
+
+    @composer.observable
+    def wrist_linear_velocity(self) -> observable.MJCFFeature:
+        """Wrist linear velocity (3, m/s, world frame), from a framelinvel sensor."""
+        return observable.MJCFFeature("sensordata", self._entity.wrist_linear_velocity_sensor)
+
+    @composer.observable
+    def wrist_angular_velocity(self) -> observable.MJCFFeature:
+        """Wrist angular velocity (3, rad/s, world frame), from a frameangvel sensor."""
+        return observable.MJCFFeature("sensordata", self._entity.wrist_angular_velocity_sensor)
 
     @composer.observable
     def segment_lengths(self) -> observable.Generic:
