@@ -145,6 +145,31 @@ def _cmd_baseline(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_slip_characterize(args: argparse.Namespace) -> int:
+    import os
+
+    from grab_suite.analysis.slip_characterization import (
+        THESIS_TIME_CONSTANTS,
+        characterize,
+        default_forces,
+    )
+
+    forces = default_forces(quick=True) if args.quick else None
+    report = characterize(args.out, forces=forces, duration=1.0 if args.quick else 2.0)
+    for tc in THESIS_TIME_CONSTANTS:
+        key = f"{tc:g}"
+        entry = report[key]
+        print(
+            f"T = {key} s: detected {entry['detected_threshold_N']:.4f} N, "
+            f"analytic m*g/mu {entry['analytic_threshold_N']:.4f} N "
+            f"({entry['error_percent']:+.3f}%), crossing-frequency threshold "
+            f"{entry['frequency_threshold_hz']:.3g} Hz, constant slip "
+            f"{1e3 * entry['constant_slip_rate_m_s']:.2f} mm/s"
+        )
+    print(f"report: {os.path.join(args.out, 'slip_characterization.json')}")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="grab-suite", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -204,6 +229,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", default="reports/baseline")
     p.set_defaults(fn=_cmd_baseline)
+
+    p = sub.add_parser(
+        "slip-characterize",
+        help="sphere-on-wall slip study (thesis Figs. 3.4-3.6, 3.11): thresholds, JSON, figures",
+    )
+    p.add_argument("--out", default="reports/slip", help="output folder")
+    p.add_argument("--quick", action="store_true", help="reduced sweep, 1 s runs")
+    p.set_defaults(fn=_cmd_slip_characterize)
 
     p = sub.add_parser("bench", help="env.step versus raw mj_step throughput, as a ratio")
     p.add_argument("--domain", default="cube_medium")

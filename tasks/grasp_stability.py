@@ -41,7 +41,7 @@ from dm_env import specs
 
 from grab_suite import physics_defaults
 from grab_suite.data import Episode, episode_trajectory
-from grab_suite.entities import CapsuleHand, GraspArena, Prop
+from grab_suite.entities import CapsuleHand, GraspArena, MocapWrist, Prop
 from grab_suite.geometry import quat_to_mat
 from grab_suite.observables import SlipDetectorConfig
 from grab_suite.observables import presets as obs_presets
@@ -247,15 +247,8 @@ class GraspStability(composer.Task):
         self._prop = self._props[self._episode.object_name]
         arena.add_free_entity(self._hand)
         arena.add_free_entity(self._prop)
-        self._wrist_target = arena.mjcf_model.worldbody.add("body", name="wrist_target", mocap=True)
-        self._wrist_target.add("site", name="wrist_target", size=[0.003], rgba=[1, 1, 0, 0.5])
-        self._weld = arena.mjcf_model.equality.add(
-            "weld",
-            name="wrist_weld",
-            body1=self._wrist_target,
-            body2=self._hand.root_body,
-            relpose=[0, 0, 0, 1, 0, 0, 0],
-            solref=physics_params.weld_solref,
+        self._wrist = MocapWrist(
+            arena.mjcf_model, self._hand.root_body, solref=physics_params.weld_solref
         )
         # Per contact segment: the strongest contact with the object (found,
         # force in the contact frame, position in the world) and the signed
@@ -297,7 +290,6 @@ class GraspStability(composer.Task):
         self._initial_rel_pos = np.zeros(3)
         self._initial_rel_mat = np.eye(3)
         self._lost = False
-        self._step_index = 0
         self._hand_geom_ids = np.zeros(0, dtype=int)
         self._object_geom_id = -1
         self._force_cache = (float("nan"), 0.0)
@@ -349,6 +341,11 @@ class GraspStability(composer.Task):
         return self._prop
 
     @property
+    def wrist(self) -> MocapWrist:
+        """The mocap wrist target the hand is welded to."""
+        return self._wrist
+
+    @property
     def episode(self) -> Episode:
         """The current episode."""
         return self._episode
@@ -391,14 +388,12 @@ class GraspStability(composer.Task):
     def _slip_prediction(self, physics: mjcf.Physics) -> np.ndarray:
         if self._predictor is None:
             return np.ones(len(self._distance_sensors))
-        plan = self._plan(self._episode)
-        h = self._slip_horizon
-        index = np.minimum(self._step_index + 1 + np.arange(h), len(plan.wrist_pos) - 1)
+        positions, quaternions = self._wrist.future(self._slip_horizon)
         return self._predictor.predict(
             physics.data.ptr,
             np.array(physics.data.ctrl),
-            plan.wrist_pos[index][:, None, :],
-            plan.wrist_quat[index][:, None, :],
+            positions[:, None, :],
+            quaternions[:, None, :],
         )
 
     def _normal_force(self, physics: mjcf.Physics) -> float:
@@ -459,7 +454,7 @@ class GraspStability(composer.Task):
         if hand is not self._hand:
             self._hand.detach()
             self._arena.add_free_entity(hand)
-            self._weld.body2 = hand.root_body
+            self._wrist.weld_to(hand.root_body)
             self._hand = hand
             for i, geom in enumerate(hand.contact_geoms):
                 self._contact_sensors[i].geom1 = geom
@@ -490,8 +485,8 @@ class GraspStability(composer.Task):
     ) -> None:
         episode, plan = self._episode, self._plan(self._episode)
         position, quat = plan.wrist_pos[0], plan.wrist_quat[0]
-        target = physics.bind(self._wrist_target)
-        target.mocap_pos, target.mocap_quat = position, quat
+        self._wrist.set_trajectory(plan.wrist_pos, plan.wrist_quat)
+        self._wrist.initialize(physics)
         self._hand.set_pose(physics, position=position, quaternion=quat)
         physics.bind(self._hand.joints).qpos = plan.qpos
         obj_quat = np.zeros(4)
@@ -507,7 +502,6 @@ class GraspStability(composer.Task):
             physics, self._hand.root_body, self._prop.body
         )
         self._lost = False
-        self._step_index = 0
         self._force_sum = 0.0
         self._steps = 0
         self._lost_at = None
@@ -560,12 +554,7 @@ class GraspStability(composer.Task):
     def before_substep(
         self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState
     ) -> None:
-        # The mocap target takes the trajectory's pose at the end of this substep.
-        plan = self._plan(self._episode)
-        self._step_index = min(self._step_index + 1, len(plan.wrist_pos) - 1)
-        target = physics.bind(self._wrist_target)
-        target.mocap_pos = plan.wrist_pos[self._step_index]
-        target.mocap_quat = plan.wrist_quat[self._step_index]
+        self._wrist.before_substep(physics)
 
     def after_step(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         pos, mat = _relative_pose(physics, self._hand.root_body, self._prop.body)

@@ -184,7 +184,7 @@ def test_wrist_follows_the_episode_trajectory():
     trajectory = episode_trajectory(env.task.episode)
     for _ in range(5):
         timestep = env.step(env.task.initial_joint_forces)
-        target = env.physics.bind(env.task._wrist_target)
+        target = env.physics.bind(env.task.wrist.body)
         t = env.physics.data.time
         np.testing.assert_allclose(target.mocap_pos, trajectory.position(t), atol=1e-9)
         # The hand (through the weld) stays within a millimetre of the target.

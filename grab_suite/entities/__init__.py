@@ -7,6 +7,7 @@ from grab_suite.entities.capsule_hand import (
     CapsuleHand,
     CapsuleHandObservables,
 )
+from grab_suite.entities.mocap_wrist import MocapWrist
 from grab_suite.entities.props import (
     PROP_SIZES,
     PROP_TYPES,
@@ -37,6 +38,7 @@ __all__ = [
     "GraspArena",
     "HandSkeleton",
     "MeshProp",
+    "MocapWrist",
     "NonConvexMeshError",
     "Prop",
     "Pyramid",
