@@ -1,7 +1,8 @@
 """The main job on the embedded data (``grab-suite experiment``, ``make run``).
 
-As far as the suite goes today it runs the baseline stability study (thesis
-Sec. 4.2) on the embedded synthetic episodes: every usable transferred
+As far as the suite goes today it runs the slip characterisation (thesis
+Figs. 3.4-3.6, 3.11) and the baseline stability study (Sec. 4.2) on the
+embedded synthetic episodes: every usable transferred
 episode replayed along its wrist trajectory with its initial joint forces
 held, at the thesis's 20% overgrip and at harder squeezes (the constant-force
 Pareto curve). Later stages add the slip characterisation, training and
@@ -39,6 +40,11 @@ def write_json_atomic(path: str | os.PathLike[str], data: Any) -> None:
         raise
 
 
+def _time_constants(slip: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """The per-time-constant entries of ``slip_characterization.json``."""
+    return {k: v for k, v in slip.items() if isinstance(v, dict) and "detected_threshold_N" in v}
+
+
 def run_experiment(
     out_dir: str | os.PathLike[str] = "reports/experiment",
     *,
@@ -49,8 +55,10 @@ def run_experiment(
 ) -> str:
     """Runs the main job and returns the path of its report folder."""
     from grab_suite.analysis.baseline import run_baseline, write_baseline_report
+    from grab_suite.analysis.slip_characterization import characterize
 
     out_dir = os.fspath(out_dir)
+    slip = characterize(os.path.join(out_dir, "slip"), progress=progress)
     records = run_baseline(
         overgrips=overgrips, max_episodes=max_episodes, workers=workers, progress=progress
     )
@@ -58,13 +66,21 @@ def run_experiment(
     lines = [
         "# grab_suite experiment report",
         "",
-        "Stages run: baseline stability study (constant joint forces, thesis Sec. 4.2) on the",
-        "embedded **synthetic** episodes (no GRAB data). Slip characterisation, training and",
-        "evaluation join this report as those stages land.",
+        "Stages run: the slip characterisation (thesis Figs. 3.4-3.6, 3.11) and the baseline",
+        "stability study (constant joint forces, Sec. 4.2) on the embedded **synthetic**",
+        "episodes (no GRAB data). Training and evaluation join this report as they land.",
         "",
         "- [baseline report](baseline/report.md)",
+        "- slip characterisation: `slip/slip_characterization.json` and figures in `slip/`",
         "",
+        "| solref time constant | analytic m*g/mu (N) | detected threshold (N) |",
+        "|---|---|---|",
     ]
+    for key, value in _time_constants(slip).items():
+        lines.append(
+            f"| {key} | {value['analytic_threshold_N']:.4f} | {value['detected_threshold_N']:.4f} |"
+        )
+    lines.append("")
     os.makedirs(out_dir, exist_ok=True)
     path = os.path.join(out_dir, "report.md")
     with open(path + ".tmp", "w", encoding="utf-8") as f:

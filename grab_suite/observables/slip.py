@@ -32,9 +32,10 @@ class SlipDetectorConfig:
         oscillations at the 100-1000 Hz crossing rates of a slipping contact
         at the 1 ms timestep (thesis Fig. 3.11).
       frequency_threshold_hz: Crossing frequency above which slip counts as
-        non-constant. Calibrated by the slip characterisation study
-        (``grab-suite slip-characterize``), which reports the value that
-        separates the sphere-on-wall forces below and above m*g/mu.
+        non-constant. The slip characterisation study (``grab-suite
+        slip-characterize``, sphere on a wall) finds holding contacts at 0 Hz
+        and slipping ones at 40.8 Hz and up (T = 0.02 s) or 61.2 Hz and up
+        (T = 0.005 s) over a 50 ms window; 20 Hz lies inside both gaps.
       timestep: Sampling period of the distances (s): the physics timestep.
     """
 
