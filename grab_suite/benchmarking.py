@@ -115,45 +115,20 @@ class PredictionCost:
 
 
 def prediction_cost(horizon: int = 100, *, repeats: int = 5) -> PredictionCost:
-    """Times ``SlipPredictor.predict`` against ``horizon`` raw ``mj_step`` calls.
+    """Times one slip prediction against ``horizon`` raw ``mj_step`` calls.
 
-    The model is a transferred embedded grasp (sphere_medium) with 15 distance
-    sensors; the raw steps run on a copy of the same state.
+    The model is the ``sphere_medium`` task's (a transferred embedded grasp,
+    15 distance sensors); the raw steps run on a copy of the same state.
     """
-    from dm_control import mjcf
-
-    from grab_suite import physics_defaults
-    from grab_suite.data import load_episodes
-    from grab_suite.entities import CapsuleHand, GraspArena, make_prop
-    from grab_suite.observables.prediction import SlipPredictor
-
-    episode = next(e for e in load_episodes(objects=["sphere_medium"]) if e.transferred)
-    hand, prop, arena = CapsuleHand(episode.skeleton), make_prop("sphere_medium"), GraspArena()
-    arena.add_free_entity(hand)
-    arena.add_free_entity(prop)
-    target = arena.mjcf_model.worldbody.add("body", name="target", mocap=True)
-    arena.mjcf_model.equality.add(
-        "weld", body1=target, body2=hand.root_body, relpose=[0, 0, 0, 1, 0, 0, 0]
+    env = suite.load(
+        "sphere_medium", "stabilize_constant", task_kwargs={"random": 0, "slip_horizon": horizon}
     )
-    sensors = [
-        arena.mjcf_model.sensor.add("distance", geom1=g, geom2=prop.geom, cutoff=0.01)
-        for g in hand.contact_geoms
-    ]
-    physics_defaults.configure(arena.mjcf_model)
-    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
-    hand.set_pose(physics, position=[0, 0, 0.3])
-    physics.bind(target).mocap_pos = [0, 0, 0.3]
-    physics.bind(hand.joints).qpos = episode.corrected_qpos
-    prop.set_pose(
-        physics, position=np.array([0, 0, 0.3]) + episode.object_pos, quaternion=episode.object_quat
-    )
-    physics.bind(hand.actuators).ctrl = episode.initial_joint_forces
-    physics.step()
-    model, data = physics.model.ptr, physics.data.ptr
-    ids = np.array([physics.bind(s).element_id for s in sensors])
-    predictor = SlipPredictor(model, ids, horizon=horizon)
-    pos = np.tile(data.mocap_pos, (horizon, 1, 1))
-    quat = np.tile(data.mocap_quat, (horizon, 1, 1))
+    env.reset()
+    env.step(env.task.initial_joint_forces)
+    model, data = env.physics.model.ptr, env.physics.data.ptr
+    predictor = env.task.slip_predictor
+    pos, quat = env.task.wrist.future(horizon)
+    pos, quat = pos[:, None, :], quat[:, None, :]
     ctrl = np.array(data.ctrl)
     best_pred, best_ref, best_raw = np.inf, np.inf, np.inf
     for _ in range(repeats):

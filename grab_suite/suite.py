@@ -30,7 +30,7 @@ from grab_suite import physics_defaults
 from grab_suite.data import Episode, load_episodes
 from grab_suite.entities import PROP_SIZES, make_prop
 from grab_suite.observables.presets import ObservationSettings
-from grab_suite.tasks import DEFAULT_CONTROL_TIMESTEP, make_task
+from grab_suite.tasks import DEFAULT_CONTROL_TIMESTEP, DEFAULT_SLIP_HORIZON, make_task
 from grab_suite.transfer import is_usable
 
 __all__ = [
@@ -69,6 +69,7 @@ def _build(
     control_timestep: float = DEFAULT_CONTROL_TIMESTEP,
     physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
     observation_settings: str | ObservationSettings | None = None,
+    slip_horizon: int = DEFAULT_SLIP_HORIZON,
     environment_kwargs: Mapping[str, Any] | None = None,
 ) -> composer.Environment:
     """The one place where a named task is wired (STYLE.md lesson 4)."""
@@ -97,6 +98,7 @@ def _build(
         control_timestep=control_timestep,
         physics_params=physics_params,
         observation_settings=observation_settings,
+        slip_horizon=slip_horizon,
     )
     kwargs: dict[str, Any] = {"strip_singleton_obs_buffer_dim": True}
     kwargs.update(environment_kwargs or {})
@@ -165,7 +167,8 @@ def load(
         ``intents`` (GRAB intents to keep), ``control_timestep`` (s),
         ``physics_params`` (a ``PhysicsParameters``) and
         ``observation_settings`` (``full``/``no_slip``/``proprio_only`` or an
-        ``ObservationSettings``; default by task name).
+        ``ObservationSettings``; default by task name) and ``slip_horizon``
+        (physics steps the slip prediction looks ahead).
       environment_kwargs: Passed on to ``composer.Environment``.
 
     Raises:

@@ -341,6 +341,11 @@ class GraspStability(composer.Task):
         return self._prop
 
     @property
+    def slip_predictor(self) -> SlipPredictor | None:
+        """The branch-and-detect slip predictor of the compiled model (None before compile)."""
+        return self._predictor
+
+    @property
     def wrist(self) -> MocapWrist:
         """The mocap wrist target the hand is welded to."""
         return self._wrist

@@ -3,11 +3,8 @@
 import mujoco
 import numpy as np
 import pytest
-from dm_control import mjcf
 
-from grab_suite import physics_defaults
-from grab_suite.data import load_episodes
-from grab_suite.entities import CapsuleHand, GraspArena, make_prop
+from grab_suite import suite
 from grab_suite.observables import SlipDetectorConfig
 from grab_suite.observables.prediction import SlipPredictor, time_to_slip
 
@@ -16,32 +13,15 @@ HORIZON = 60
 
 @pytest.fixture(scope="module")
 def scene():
-    """A transferred grasp: hand welded to a mocap target, object free, distance sensors."""
-    episode = next(e for e in load_episodes(objects=["sphere_medium"]) if e.transferred)
-    hand, prop, arena = CapsuleHand(episode.skeleton), make_prop("sphere_medium"), GraspArena()
-    arena.add_free_entity(hand)
-    arena.add_free_entity(prop)
-    target = arena.mjcf_model.worldbody.add("body", name="target", mocap=True)
-    arena.mjcf_model.equality.add(
-        "weld", body1=target, body2=hand.root_body, relpose=[0, 0, 0, 1, 0, 0, 0]
+    """The sphere_medium task after a few steps: a transferred grasp in motion."""
+    env = suite.load(
+        "sphere_medium", "stabilize_constant", task_kwargs={"random": 0, "slip_horizon": HORIZON}
     )
-    sensors = [
-        arena.mjcf_model.sensor.add("distance", geom1=g, geom2=prop.geom, cutoff=0.01)
-        for g in hand.contact_geoms
-    ]
-    physics_defaults.configure(arena.mjcf_model)
-    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
-    physics.bind(target).mocap_pos = [0, 0, 0.3]
-    hand.set_pose(physics, position=[0, 0, 0.3])
-    physics.bind(hand.joints).qpos = episode.corrected_qpos
-    prop.set_pose(
-        physics, position=np.array([0, 0, 0.3]) + episode.object_pos, quaternion=episode.object_quat
-    )
-    physics.bind(hand.actuators).ctrl = episode.initial_joint_forces
-    for _ in range(20):  # a warm start that is not zero
-        physics.step()
-    ids = np.array([physics.bind(s).element_id for s in sensors])
-    return physics, ids, episode
+    env.reset()
+    for _ in range(2):  # a warm start that is not zero
+        env.step(env.task.initial_joint_forces)
+    predictor = env.task.slip_predictor
+    return env.physics, predictor.sensor_ids, env
 
 
 def _mocap(n, start):
@@ -97,26 +77,37 @@ def test_bad_horizon(scene):
         SlipPredictor(physics.model.ptr, ids, horizon=1)
 
 
-def test_warmstart_matters(scene):
-    """Without qacc_warmstart the branch is not bit-exact (why it is snapshot)."""
-    physics, ids, _ = scene
-    model, data = physics.model.ptr, physics.data.ptr
-    predictor = SlipPredictor(model, ids, horizon=HORIZON)
-    pos, quat = _mocap(HORIZON, data.mocap_pos[0].copy())
-    ctrl = np.array(data.ctrl)
-    exact = predictor.rollout_distances(data, ctrl, pos, quat)
-    cold = mujoco.MjData(model)
-    state = np.empty(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
-    mujoco.mj_getState(model, data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    mujoco.mj_setState(model, cold, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    mujoco.mj_setState(
-        model,
-        cold,
-        np.concatenate([ctrl, data.mocap_pos.ravel(), data.mocap_quat.ravel()]),
+def test_warmstart_matters():
+    """Without qacc_warmstart the branch is not bit-exact in general (why it is snapshot)."""
+    env = suite.load(
+        "sphere_medium", "stabilize_constant", task_kwargs={"random": 3, "slip_horizon": HORIZON}
+    )
+    env.reset()
+    differs = []
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    inputs = (
         mujoco.mjtState.mjSTATE_CTRL
         | mujoco.mjtState.mjSTATE_MOCAP_POS
-        | mujoco.mjtState.mjSTATE_MOCAP_QUAT,
+        | mujoco.mjtState.mjSTATE_MOCAP_QUAT
     )
-    cold_predictor = SlipPredictor(model, ids, horizon=HORIZON)
-    without = cold_predictor.rollout_distances(cold, ctrl, pos, quat)
-    assert not np.array_equal(exact, without)
+    for _ in range(6):
+        timestep = env.step(env.task.initial_joint_forces)
+        model, data = env.physics.model.ptr, env.physics.data.ptr
+        predictor = env.task.slip_predictor
+        pos, quat = env.task.wrist.future(HORIZON)
+        ctrl = np.array(data.ctrl)
+        exact = predictor.rollout_distances(data, ctrl, pos[:, None], quat[:, None])
+        cold = mujoco.MjData(model)
+        state = np.empty(mujoco.mj_stateSize(model, spec))
+        mujoco.mj_getState(model, data, state, spec)
+        mujoco.mj_setState(model, cold, state, spec)
+        user = np.empty(mujoco.mj_stateSize(model, inputs))
+        mujoco.mj_getState(model, data, user, inputs)
+        mujoco.mj_setState(model, cold, user, inputs)  # qacc_warmstart left at zero
+        without = SlipPredictor(model, predictor.sensor_ids, horizon=HORIZON).rollout_distances(
+            cold, ctrl, pos[:, None], quat[:, None]
+        )
+        differs.append(not np.array_equal(exact, without))
+        if timestep.last():
+            break
+    assert any(differs)

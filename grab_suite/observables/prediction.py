@@ -88,8 +88,8 @@ class SlipPredictor:
         self._model = model
         self._config = config
         self._horizon = horizon
-        sensor_ids = np.asarray(sensor_ids, dtype=int)
-        self._columns = model.sensor_adr[sensor_ids]
+        self._sensor_ids = np.asarray(sensor_ids, dtype=int)
+        self._columns = model.sensor_adr[self._sensor_ids]
         self._scratch = mujoco.MjData(model)
         self._state = np.empty(mujoco.mj_stateSize(model, _STATE_SPEC))
         ncontrol = mujoco.mj_stateSize(model, _CONTROL_SPEC)
@@ -100,6 +100,11 @@ class SlipPredictor:
     @property
     def horizon(self) -> int:
         return self._horizon
+
+    @property
+    def sensor_ids(self) -> np.ndarray:
+        """Ids of the distance sensors read, one per segment."""
+        return self._sensor_ids.copy()
 
     def _controls(
         self, ctrl: np.ndarray, mocap_pos: np.ndarray, mocap_quat: np.ndarray
