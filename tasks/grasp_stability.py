@@ -294,12 +294,13 @@ class GraspStability(composer.Task):
         self._object_geom_id = -1
         self._force_cache = (float("nan"), 0.0)
 
-        # Privileged signals (not policy inputs, off unless enabled by hand).
         self._task_observables = {
+            # Privileged signals, not policy inputs: off unless enabled by hand.
             "object_position_in_wrist": observable.Generic(self._object_position_in_wrist),
             "hand_object_force": observable.Generic(
                 lambda physics: np.array([self._normal_force(physics)])
             ),
+            # Thesis Table 3.3 inputs, switched on by the observation preset.
             # Contact position in the segment's body frame (origin at the
             # segment's proximal joint, axes of the hand at rest), zeros
             # without contact.
