@@ -254,28 +254,29 @@ class GraspStability(composer.Task):
         # force in the contact frame, position in the world) and the signed
         # segment-object distance for the slip detector. Their geom2 follows
         # the prop when it changes.
-        self._contact_sensors = [
-            arena.mjcf_model.sensor.add(
-                "contact",
-                name=f"contact_{i}",
-                geom1=g,
-                geom2=self._prop.geom,
-                num=1,
-                data="found force pos",
-                reduce="maxforce",
+        self._contact_sensors, self._distance_sensors = [], []
+        for i, geom in enumerate(self._hand.contact_geoms):
+            sensors = arena.mjcf_model.sensor
+            self._contact_sensors.append(
+                sensors.add(
+                    "contact",
+                    name=f"contact_{i}",
+                    geom1=geom,
+                    geom2=self._prop.geom,
+                    num=1,
+                    data="found force pos",
+                    reduce="maxforce",
+                )
             )
-            for i, g in enumerate(self._hand.contact_geoms)
-        ]
-        self._distance_sensors = [
-            arena.mjcf_model.sensor.add(
-                "distance",
-                name=f"distance_{i}",
-                geom1=g,
-                geom2=self._prop.geom,
-                cutoff=_DISTANCE_CUTOFF,
+            self._distance_sensors.append(
+                sensors.add(
+                    "distance",
+                    name=f"distance_{i}",
+                    geom1=geom,
+                    geom2=self._prop.geom,
+                    cutoff=_DISTANCE_CUTOFF,
+                )
             )
-            for i, g in enumerate(self._hand.contact_geoms)
-        ]
         physics_defaults.configure(arena.mjcf_model, physics_params)
         self.set_timesteps(
             control_timestep=control_timestep, physics_timestep=physics_params.timestep
