@@ -66,6 +66,7 @@ def _build(
     split: str = "all",
     episodes: str | os.PathLike[str] | Sequence[Episode] | None = None,
     intents: Sequence[str] | None = None,
+    action_mode: str = "absolute",
     control_timestep: float = DEFAULT_CONTROL_TIMESTEP,
     physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
     observation_settings: str | ObservationSettings | None = None,
@@ -95,12 +96,18 @@ def _build(
         {name: make_prop(name, params=physics_params) for name in names},
         episodes=chosen,
         reward=reward,
+        action_mode=action_mode,
         control_timestep=control_timestep,
         physics_params=physics_params,
         observation_settings=observation_settings,
         slip_horizon=slip_horizon,
     )
-    kwargs: dict[str, Any] = {"strip_singleton_obs_buffer_dim": True}
+    # A diverging simulation ends its episode (flagged in the task's
+    # episode_metrics) instead of raising PhysicsError into a training run.
+    kwargs: dict[str, Any] = {
+        "strip_singleton_obs_buffer_dim": True,
+        "raise_exception_on_physics_error": False,
+    }
     kwargs.update(environment_kwargs or {})
     return composer.Environment(task, random_state=random, **kwargs)
 
@@ -164,7 +171,10 @@ def load(
       task_kwargs: Task options: ``random`` (seed or RandomState, as in
         dm_control's suite), ``split`` (``all``/``train``/``test``),
         ``episodes`` (a directory of episodes, or a list of ``Episode``),
-        ``intents`` (GRAB intents to keep), ``control_timestep`` (s),
+        ``intents`` (GRAB intents to keep), ``action_mode`` (``absolute``
+        joint forces, or ``residual`` offsets from the episode's initial
+        forces, whose zero action is the constant-force baseline),
+        ``control_timestep`` (s),
         ``physics_params`` (a ``PhysicsParameters``) and
         ``observation_settings`` (``full``/``no_slip``/``proprio_only`` or an
         ``ObservationSettings``; default by task name) and ``slip_horizon``

@@ -24,8 +24,19 @@ Rewards (thesis Sec. 3.10.2):
   exponential  R = exp(t) / (F_grasp + 1) (Eq. 3.17), t the episode time in s
                and F_grasp the total hand-object normal contact force in N.
 
+Actions (``action_mode``) are the 20 joint forces (N*m):
+  absolute     the motor commands themselves, within the actuator limits.
+  residual     an offset added to the episode's initial joint forces (the
+               constant-force baseline of thesis Sec. 4.2); the sum is clipped
+               to the actuator limits. A zero action reproduces the baseline
+               exactly: the pass-through start of thesis Sec. 5.2.
+
 Termination: a lost grasp (:class:`GraspLoss`) ends the episode with discount
-0; the end of the trajectory truncates it with discount 1.
+0; the end of the trajectory truncates it with discount 1. A diverging
+simulation (a new MuJoCo warning, or a non-finite state) ends it with discount
+0, reward 0 and ``episode_metrics['physics_diverged']``; build the environment
+with ``raise_exception_on_physics_error=False`` (the suite does) so that
+dm_control reports it instead of raising ``PhysicsError``.
 """
 
 from __future__ import annotations
@@ -48,6 +59,7 @@ from grab_suite.observables import presets as obs_presets
 from grab_suite.observables.prediction import SlipPredictor
 
 __all__ = [
+    "ACTION_MODES",
     "DEFAULT_CONTROL_TIMESTEP",
     "DEFAULT_GRIP_FRACTION",
     "REWARDS",
@@ -69,6 +81,19 @@ DEFAULT_CONTROL_TIMESTEP = 0.01
 DEFAULT_GRIP_FRACTION = 0.03
 
 REWARDS = ("constant", "exponential")
+ACTION_MODES = ("absolute", "residual")
+
+# MuJoCo warnings that mean the simulation has diverged (mjtWarning): a bad
+# qpos/qvel/qacc makes MuJoCo reset the state to the model's reference pose.
+_DIVERGENCE_WARNINGS = tuple(
+    int(w)
+    for w in (
+        mujoco.mjtWarning.mjWARN_BADQPOS,
+        mujoco.mjtWarning.mjWARN_BADQVEL,
+        mujoco.mjtWarning.mjWARN_BADQACC,
+        mujoco.mjtWarning.mjWARN_BADCTRL,
+    )
+)
 
 # Slip prediction horizon in physics steps: 100 ms, the human frictional grip
 # response time (thesis Sec. 1.1): what a reflex could still act on.
@@ -185,6 +210,7 @@ class GraspStability(composer.Task):
         episodes: Sequence[Episode],
         *,
         reward: str = "constant",
+        action_mode: str = "absolute",
         control_timestep: float = DEFAULT_CONTROL_TIMESTEP,
         grasp_loss: GraspLoss = GraspLoss(),
         physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
@@ -200,6 +226,8 @@ class GraspStability(composer.Task):
           props: A prop per object (``Episode.object_name``).
           episodes: The episodes to draw from (at least one).
           reward: One of ``REWARDS``.
+          action_mode: One of ``ACTION_MODES``: absolute joint forces, or
+            offsets from the episode's initial forces (zero = the baseline).
           control_timestep: Seconds per agent step; a multiple of the physics
             timestep.
           grasp_loss: The grasp-loss criterion that terminates episodes.
@@ -211,6 +239,10 @@ class GraspStability(composer.Task):
         """
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; valid: {', '.join(REWARDS)}")
+        if action_mode not in ACTION_MODES:
+            raise ValueError(
+                f"unknown action_mode {action_mode!r}; valid: {', '.join(ACTION_MODES)}"
+            )
         n_sub = control_timestep / physics_params.timestep
         if not (control_timestep > 0 and abs(n_sub - round(n_sub)) < 1e-9):
             raise ValueError(
@@ -232,6 +264,9 @@ class GraspStability(composer.Task):
         self._props = dict(props)
         self._episodes = episodes
         self._reward = reward
+        self._action_mode = action_mode
+        self._diverged = False
+        self._warnings_at_reset = np.zeros(len(_DIVERGENCE_WARNINGS), dtype=int)
         self._grasp_loss = grasp_loss
         self._params = physics_params
         self._plans: dict[str, _EpisodePlan] = {}
@@ -365,6 +400,43 @@ class GraspStability(composer.Task):
     def initial_joint_forces(self) -> np.ndarray:
         """The current episode's initial joint forces (the constant-force baseline)."""
         return self._plan(self._episode).joint_forces.copy()
+
+    @property
+    def trajectory_duration_s(self) -> float:
+        """How long the current episode's wrist trajectory is replayed (s).
+
+        The trajectory resampled at the physics rate ends at the last whole
+        physics step within the recording (``Episode.duration_s``).
+        """
+        return self._plan(self._episode).duration
+
+    @property
+    def action_mode(self) -> str:
+        """``absolute`` joint forces or ``residual`` offsets from the initial forces."""
+        return self._action_mode
+
+    @property
+    def reward_name(self) -> str:
+        """``constant`` (Eq. 3.16) or ``exponential`` (Eq. 3.17)."""
+        return self._reward
+
+    @property
+    def baseline_action(self) -> np.ndarray:
+        """The action that holds the initial joint forces (the constant-force baseline).
+
+        The initial forces themselves in ``absolute`` mode, zeros in ``residual``.
+        """
+        if self._action_mode == "residual":
+            return np.zeros(len(self._hand.actuators))
+        return self.initial_joint_forces
+
+    def joint_forces(self, action: np.ndarray) -> np.ndarray:
+        """The motor commands (N*m) an action asks for, clipped to the actuator limits."""
+        action = np.asarray(action, dtype=np.float64)
+        limits = self._hand.force_limits
+        if self._action_mode == "residual":
+            action = self._plan(self._episode).joint_forces + action
+        return np.clip(action, -limits, limits)
 
     @property
     def task_observables(self) -> dict[str, observable.Observable]:
@@ -509,6 +581,8 @@ class GraspStability(composer.Task):
             physics, self._hand.root_body, self._prop.body
         )
         self._lost = False
+        self._diverged = False
+        self._warnings_at_reset = self._divergence_warnings(physics)
         self._force_sum = 0.0
         self._steps = 0
         self._lost_at = None
@@ -531,11 +605,20 @@ class GraspStability(composer.Task):
             "relative_duration": float(min(1.0, duration / plan.duration)),
             "held_to_end": bool(self._lost_at is None and self._time >= plan.duration - 1e-9),
             "mean_grip_force_N": self._force_sum / self._steps if self._steps else 0.0,
-            "physics_diverged": False,
+            "physics_diverged": self._diverged,
         }
 
     def action_spec(self, physics: mjcf.Physics) -> specs.BoundedArray:
-        limits = physics.bind(self._hand.actuators).ctrlrange
+        """20 joint forces (N*m), bounded by the actuator limits.
+
+        Absolute: the actuator ranges. Residual: any offset that can move a
+        motor across its whole range from any initial force (plus or minus
+        the range's width); the sum is clipped to the range.
+        """
+        limits = np.array(physics.bind(self._hand.actuators).ctrlrange)
+        if self._action_mode == "residual":
+            width = limits[:, 1] - limits[:, 0]
+            limits = np.stack([-width, width], axis=1)
         return specs.BoundedArray(
             shape=(len(self._hand.actuators),),
             dtype=np.float64,
@@ -556,14 +639,32 @@ class GraspStability(composer.Task):
             bad = np.flatnonzero(~np.isfinite(action))
             names = [self._hand.actuators[i].name for i in bad]
             raise ValueError(f"action has non-finite joint forces for {names}: {action[bad]}")
-        physics.bind(self._hand.actuators).ctrl = action
+        physics.bind(self._hand.actuators).ctrl = self.joint_forces(action)
 
     def before_substep(
         self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState
     ) -> None:
         self._wrist.before_substep(physics)
 
+    def _divergence_warnings(self, physics: mjcf.Physics) -> np.ndarray:
+        return np.array([physics.data.warning[w].number for w in _DIVERGENCE_WARNINGS])
+
+    def _check_divergence(self, physics: mjcf.Physics) -> bool:
+        # New MuJoCo instability warnings since the reset (MuJoCo has then
+        # reset the state itself), or a non-finite state it did not catch.
+        if np.any(self._divergence_warnings(physics) > self._warnings_at_reset):
+            return True
+        d = physics.data
+        return not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))
+
     def after_step(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
+        if self._diverged or self._check_divergence(physics):
+            # MuJoCo has reset the state (and its clock): the episode's time
+            # stays at the end of the last sound step.
+            self._diverged = True
+            if self._lost_at is None:
+                self._lost_at = self._time
+            return
         pos, mat = _relative_pose(physics, self._hand.root_body, self._prop.body)
         displacement = float(np.linalg.norm(pos - self._initial_rel_pos))
         relative = self._initial_rel_mat.T @ mat
@@ -576,15 +677,17 @@ class GraspStability(composer.Task):
             self._lost_at = self._time
 
     def get_reward(self, physics: mjcf.Physics) -> float:
+        if self._diverged:
+            return 0.0
         if self._reward == "constant":
             return 1.0  # Eq. 3.16
         return float(np.exp(physics.data.time) / (self._normal_force(physics) + 1.0))  # Eq. 3.17
 
     def should_terminate_episode(self, physics: mjcf.Physics) -> bool:
-        return self._lost or self._trajectory_done(physics)
+        return self._diverged or self._lost or self._trajectory_done(physics)
 
     def get_discount(self, physics: mjcf.Physics) -> float:
-        return 0.0 if self._lost else 1.0
+        return 0.0 if (self._lost or self._diverged) else 1.0
 
     def _trajectory_done(self, physics: mjcf.Physics) -> bool:
         return physics.data.time >= self._plan(self._episode).duration - 1e-9

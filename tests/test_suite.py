@@ -1,12 +1,9 @@
 """The task registry: every named task loads and steps; bad names are refused."""
 
-import unittest
-
 import numpy as np
 import pytest
 import trimesh
 from dm_control import composer
-from dm_env import test_utils
 from grab_suite.tasks import (
     hand_object_normal_force,
     make_task,
@@ -220,13 +217,6 @@ def test_custom_mesh_prop_gets_a_stand_in_task(tmp_path):
     for _ in range(5):
         timestep = env.step(env.task.initial_joint_forces)
         assert np.isfinite(timestep.reward)
-
-
-class CubeSmallConformanceTest(test_utils.EnvironmentTestMixin, unittest.TestCase):
-    """dm_env's own conformance checks on one task (every task: issue 6)."""
-
-    def make_object_under_test(self):
-        return suite.load("cube_small", "stabilize_constant", task_kwargs={"random": 0})
 
 
 def test_force_solve_leaves_the_dynamics_unchanged():

@@ -122,7 +122,7 @@ def _run_object(episodes: list[Episode], overgrips: Sequence[float]) -> list[Bas
 
 
 def run_baseline(
-    source: str | os.PathLike[str] | None = None,
+    source: str | os.PathLike[str] | Sequence[Episode] | None = None,
     *,
     split: str = "all",
     overgrips: Sequence[float] = (DEFAULT_OVERGRIP,),
@@ -133,14 +133,17 @@ def run_baseline(
     """Holds each usable episode's initial forces (times each scale) and records its IGD.
 
     Args:
-      source: Episode directory (None: the embedded set / $GRAB_SUITE_EPISODES).
-      split: "all", "train" or "test".
+      source: Episode directory (None: the embedded set / $GRAB_SUITE_EPISODES),
+        or the episodes themselves.
+      split: "all", "train" or "test" (of a directory; episodes given are used as they are).
       overgrips: Overgrips to hold (the sweep); forces scale by o / 1.2.
       max_episodes: Keep only the first N usable episodes (by id), for quick runs.
       workers: Processes (one object at a time each).
       progress: Show a progress bar.
     """
-    episodes = [e for e in load_episodes(source, split=split) if is_usable(e) and e.transferred]
+    if source is None or isinstance(source, (str, os.PathLike)):
+        source = load_episodes(source, split=split)
+    episodes = [e for e in source if is_usable(e) and e.transferred]
     if max_episodes is not None:
         episodes = episodes[:max_episodes]
     if not episodes:
