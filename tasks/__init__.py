@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 from grab_suite.tasks.grasp_stability import (
+    ACTION_MODES,
     DEFAULT_CONTROL_TIMESTEP,
     DEFAULT_GRIP_FRACTION,
     DEFAULT_SLIP_HORIZON,
@@ -28,6 +29,7 @@ from grab_suite.entities import CapsuleHand, GraspArena, HandSkeleton, Prop
 from grab_suite.observables.presets import ObservationSettings
 
 __all__ = [
+    "ACTION_MODES",
     "DEFAULT_CONTROL_TIMESTEP",
     "DEFAULT_GRIP_FRACTION",
     "DEFAULT_SLIP_HORIZON",
@@ -49,6 +51,7 @@ def make_task(
     *,
     episodes: Sequence[Episode] | None = None,
     reward: str = "constant",
+    action_mode: str = "absolute",
     skeleton: HandSkeleton | None = None,
     control_timestep: float = DEFAULT_CONTROL_TIMESTEP,
     grasp_loss: GraspLoss | None = None,
@@ -66,6 +69,8 @@ def make_task(
         If None, one still-wrist stand-in episode per prop is made
         (``stand_in_episode``), with ``skeleton``'s hand.
       reward: ``"constant"`` (Eq. 3.16) or ``"exponential"`` (Eq. 3.17).
+      action_mode: ``"absolute"`` joint forces or ``"residual"`` offsets from
+        each episode's initial forces (a zero action is the baseline).
       skeleton: The hand for stand-in episodes; the default adult hand if None.
       control_timestep: Seconds per agent step.
       grasp_loss: Grasp-loss criterion; ``GraspLoss()`` if None.
@@ -99,6 +104,7 @@ def make_task(
         props,
         episodes,
         reward=reward,
+        action_mode=action_mode,
         control_timestep=control_timestep,
         grasp_loss=GraspLoss() if grasp_loss is None else grasp_loss,
         physics_params=physics_params,
