@@ -29,6 +29,7 @@ from dm_control.utils import containers
 from grab_suite import physics_defaults
 from grab_suite.data import Episode, load_episodes
 from grab_suite.entities import PROP_SIZES, make_prop
+from grab_suite.environment import GraspEnvironment
 from grab_suite.observables.presets import ObservationSettings
 from grab_suite.tasks import DEFAULT_CONTROL_TIMESTEP, DEFAULT_SLIP_HORIZON, make_task
 from grab_suite.transfer import is_usable
@@ -109,7 +110,7 @@ def _build(
         "raise_exception_on_physics_error": False,
     }
     kwargs.update(environment_kwargs or {})
-    return composer.Environment(task, random_state=random, **kwargs)
+    return GraspEnvironment(task, random_state=random, **kwargs)
 
 
 def _register() -> tuple[dict[str, containers.TaggedTasks], tuple[str, ...]]:

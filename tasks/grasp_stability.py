@@ -184,8 +184,15 @@ def _configure(obs: observable.Observable, options: Mapping[str, object]) -> Non
 def _relative_pose(physics: mjcf.Physics, wrist, obj) -> tuple[np.ndarray, np.ndarray]:
     """Object position and rotation matrix in the wrist frame."""
     w, o = physics.bind(wrist), physics.bind(obj)
-    rw = w.xmat.reshape(3, 3)
-    return rw.T @ (o.xpos - w.xpos), rw.T @ o.xmat.reshape(3, 3)
+    return _relative_pose_of_ids(physics, w.element_id, o.element_id)
+
+
+def _relative_pose_of_ids(
+    physics: mjcf.Physics, wrist_id: int, obj_id: int
+) -> tuple[np.ndarray, np.ndarray]:
+    xpos, xmat = physics.data.xpos, physics.data.xmat
+    rw = xmat[wrist_id].reshape(3, 3)
+    return rw.T @ (xpos[obj_id] - xpos[wrist_id]), rw.T @ xmat[obj_id].reshape(3, 3)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -328,6 +335,10 @@ class GraspStability(composer.Task):
         self._lost = False
         self._hand_geom_ids = np.zeros(0, dtype=int)
         self._object_geom_id = -1
+        # Indices in the compiled model, for direct mjData access each step.
+        self._actuator_ids = np.zeros(0, dtype=int)
+        self._wrist_body_id = -1
+        self._object_body_id = -1
         self._force_cache = (float("nan"), 0.0)
 
         self._task_observables = {
@@ -551,6 +562,10 @@ class GraspStability(composer.Task):
             [physics.bind(g).element_id for g in (self._hand.palm_geom, *self._hand.segment_geoms)]
         )
         self._object_geom_id = int(physics.bind(self._prop.geom).element_id)
+        self._actuator_ids = np.array(physics.bind(self._hand.actuators).element_id)
+        self._wrist_body_id = int(physics.bind(self._hand.root_body).element_id)
+        self._object_body_id = int(physics.bind(self._prop.body).element_id)
+        self._wrist.after_compile(physics)
         self._force_cache = (float("nan"), 0.0)
         self._predictor = SlipPredictor(
             physics.model.ptr,
@@ -639,7 +654,9 @@ class GraspStability(composer.Task):
             bad = np.flatnonzero(~np.isfinite(action))
             names = [self._hand.actuators[i].name for i in bad]
             raise ValueError(f"action has non-finite joint forces for {names}: {action[bad]}")
-        physics.bind(self._hand.actuators).ctrl = self.joint_forces(action)
+        # Direct mjData write: a binding write would first run a forward pass
+        # on the physics the last substep's mocap update marked dirty.
+        physics.data.ctrl[self._actuator_ids] = self.joint_forces(action)
 
     def before_substep(
         self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState
@@ -665,7 +682,7 @@ class GraspStability(composer.Task):
             if self._lost_at is None:
                 self._lost_at = self._time
             return
-        pos, mat = _relative_pose(physics, self._hand.root_body, self._prop.body)
+        pos, mat = _relative_pose_of_ids(physics, self._wrist_body_id, self._object_body_id)
         displacement = float(np.linalg.norm(pos - self._initial_rel_pos))
         relative = self._initial_rel_mat.T @ mat
         rotation = float(np.arccos(np.clip((np.trace(relative) - 1.0) / 2.0, -1.0, 1.0)))

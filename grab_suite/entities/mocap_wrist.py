@@ -47,6 +47,7 @@ class MocapWrist:
         self._positions = np.zeros((1, 3))
         self._quaternions = np.array([[1.0, 0.0, 0.0, 0.0]])
         self._index = 0
+        self._mocap_id = -1
 
     @property
     def body(self) -> mjcf.Element:
@@ -87,19 +88,29 @@ class MocapWrist:
         index = np.minimum(self._index + 1 + np.arange(steps), len(self._positions) - 1)
         return self._positions[index], self._quaternions[index]
 
+    def after_compile(self, physics: mjcf.Physics) -> None:
+        """Caches the target's mocap index in a newly compiled model."""
+        self._mocap_id = int(physics.bind(self._body).mocapid)
+
     def initialize(self, physics: mjcf.Physics) -> None:
         """Puts the target at the trajectory's first pose."""
+        self._mocap_id = int(physics.bind(self._body).mocapid)
         self._index = 0
         target = physics.bind(self._body)
         target.mocap_pos = self._positions[0]
         target.mocap_quat = self._quaternions[0]
 
     def before_substep(self, physics: mjcf.Physics) -> None:
-        """Moves the target to the pose at the end of the coming substep."""
+        """Moves the target to the pose at the end of the coming substep.
+
+        Writes ``mjData.mocap_pos``/``mocap_quat`` directly (a binding would
+        mark the physics dirty and cost a forward pass at the next binding
+        write); the coming step's position stage reads them either way.
+        """
         self._index = min(self._index + 1, len(self._positions) - 1)
-        target = physics.bind(self._body)
-        target.mocap_pos = self._positions[self._index]
-        target.mocap_quat = self._quaternions[self._index]
+        data = physics.data
+        data.mocap_pos[self._mocap_id] = self._positions[self._index]
+        data.mocap_quat[self._mocap_id] = self._quaternions[self._index]
 
     def tracking_error(self, physics: mjcf.Physics, hand_root: mjcf.Element) -> tuple[float, float]:
         """(position error in m, orientation error in rad) of the hand against the target."""
