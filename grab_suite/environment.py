@@ -32,7 +32,34 @@ _log = logging.getLogger(__name__)
 
 
 class GraspEnvironment(composer.Environment):
-    """A ``composer.Environment`` whose substeps skip dm_control's per-step wrappers."""
+    """A ``composer.Environment`` whose substeps skip dm_control's per-step wrappers.
+
+    It also recompiles the model only when the episode needs another one: a
+    task with a ``model_changed`` property (``GraspStability``: another
+    subject's hand or another object) is recompiled after
+    ``initialize_episode_mjcf`` only when that is true. composer's default
+    recompiles on every reset (``recompile_mjcf_every_episode=True``), which
+    costs tens of milliseconds for an unchanged model.
+    """
+
+    def __init__(self, task: composer.Task, *args, **kwargs) -> None:
+        self._recompile_when_changed = hasattr(task, "model_changed") and kwargs.get(
+            "recompile_mjcf_every_episode", True
+        )
+        if self._recompile_when_changed:
+            kwargs["recompile_mjcf_every_episode"] = False
+        super().__init__(task, *args, **kwargs)
+
+    def _reset_attempt(self) -> dm_env.TimeStep:
+        if (
+            self._recompile_when_changed
+            and not self._mjcf_never_compiled
+            and not self._fixed_initial_state
+        ):
+            self._hooks.initialize_episode_mjcf(self._random_state)
+            if self._task.model_changed:
+                self._recompile_physics_and_update_observables()
+        return super()._reset_attempt()
 
     def _fast_path(self) -> bool:
         # The direct calls reproduce Physics.step only for its legacy,

@@ -279,6 +279,7 @@ class GraspStability(composer.Task):
         self._plans: dict[str, _EpisodePlan] = {}
         self._episode_index = {e.id: i for i, e in enumerate(episodes)}
         self._selected: str | None = None
+        self._model_changed = True
         self._force_sum = 0.0
         self._steps = 0
         self._lost_at: float | None = None
@@ -541,6 +542,8 @@ class GraspStability(composer.Task):
             episode = self._episodes[random_state.randint(len(self._episodes))]
         hand = self._hands[episode.subject]
         prop = self._props[episode.object_name]
+        if hand is not self._hand or prop is not self._prop:
+            self._model_changed = True
         if hand is not self._hand:
             self._hand.detach()
             self._arena.add_free_entity(hand)
@@ -557,7 +560,16 @@ class GraspStability(composer.Task):
                 sensor.geom2 = prop.geom
         self._episode = episode
 
+    @property
+    def model_changed(self) -> bool:
+        """Whether the MJCF model changed since the last compile (another hand or object).
+
+        ``GraspEnvironment`` recompiles only then.
+        """
+        return self._model_changed
+
     def after_compile(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
+        self._model_changed = False
         self._hand_geom_ids = np.array(
             [physics.bind(g).element_id for g in (self._hand.palm_geom, *self._hand.segment_geoms)]
         )

@@ -46,3 +46,20 @@ def test_physics_error_raises_unless_asked_not_to():
     env.physics.data.qvel[:] = np.nan
     with pytest.raises(control.PhysicsError, match="mjWARN_BAD"):
         env.step(env.task.baseline_action)
+
+
+def test_model_is_recompiled_only_when_the_episode_needs_another():
+    env = suite.load("sphere_medium", "stabilize_constant_noslip", task_kwargs={"random": 0})
+    env.reset()
+    assert len({e.subject for e in env.task.episodes}) > 1
+    # Same hand and object as the last episode: the compiled model is kept.
+    env.task.select_episode(env.task.episode.id)
+    model = env.physics.model.ptr
+    env.reset()
+    assert env.physics.model.ptr is model
+    # Another subject's hand: a new model.
+    other = next(e for e in env.task.episodes if e.subject != env.task.episode.subject)
+    env.task.select_episode(other.id)
+    env.reset()
+    assert env.physics.model.ptr is not model
+    assert env.task.episode.subject == other.subject
