@@ -2,7 +2,8 @@
 
 ``step_throughput`` compares raw ``mj_step`` on a task's compiled model with
 ``env.step`` of the same task at the same number of physics substeps. Both
-start from the same state and apply the same constant joint forces.
+start from the same state and apply the same constant joint forces; the raw
+loop leaves the mocap wrist where it is, ``env.step`` moves it every substep.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import time
 
 import mujoco
 import numpy as np
+from dm_control import composer
 
 from grab_suite import suite
 
@@ -24,6 +26,7 @@ class StepThroughput:
 
     domain: str
     task: str
+    environment: str
     substeps: int
     raw_physics_steps_per_s: float
     env_physics_steps_per_s: float
@@ -43,11 +46,15 @@ def step_throughput(
     n_steps: int = 500,
     repeats: int = 3,
     seed: int = 0,
+    environment: str = "grasp",
 ) -> StepThroughput:
     """Measures raw physics and env.step throughput on one task's model.
 
     Args:
       domain, task: The named task to measure.
+      environment: ``grasp`` (the suite's ``GraspEnvironment``) or
+        ``composer`` (plain ``composer.Environment`` around the same task,
+        recompiling on every reset as composer does by default).
       n_steps: Control steps per timed run.
       repeats: Timed runs of each kind, interleaved; the best of each is kept.
       seed: Task seed.
@@ -58,6 +65,16 @@ def step_throughput(
         task_kwargs={"random": seed},
         environment_kwargs={"time_limit": float("inf")},
     )
+    if environment == "composer":
+        env = composer.Environment(
+            env.task,
+            random_state=seed,
+            time_limit=float("inf"),
+            strip_singleton_obs_buffer_dim=True,
+            raise_exception_on_physics_error=False,
+        )
+    elif environment != "grasp":
+        raise ValueError(f"unknown environment {environment!r}; valid: grasp, composer")
     env.reset()
     action = np.asarray(env.task.initial_joint_forces, dtype=np.float64)
     substeps = round(env.control_timestep() / env.physics.timestep())
@@ -91,6 +108,7 @@ def step_throughput(
     return StepThroughput(
         domain=domain,
         task=task,
+        environment=environment,
         substeps=substeps,
         raw_physics_steps_per_s=physics_steps / raw_best,
         env_physics_steps_per_s=physics_steps / env_best,

@@ -30,17 +30,46 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
     from grab_suite.benchmarking import prediction_cost, step_throughput
 
-    r = step_throughput(args.domain, args.task, n_steps=args.steps, repeats=args.repeats)
-    print(f"model: {r.domain}/{r.task}, {r.substeps} substeps per env step")
-    print(f"raw mj_step:  {r.raw_physics_steps_per_s:10.0f} physics steps/s")
+    table = Table(title=f"env.step against raw mj_step on the same model ({args.domain})")
+    for column in (
+        "task",
+        "environment",
+        "raw physics steps/s",
+        "env physics steps/s",
+        "env steps/s",
+        "ratio env/raw",
+        "reset ms",
+    ):
+        table.add_column(column, justify="right")
+    noslip = args.task if args.task.endswith("_noslip") else f"{args.task}_noslip"
+    for task in (noslip, noslip.removesuffix("_noslip")):
+        for environment in ("grasp", "composer"):
+            r = step_throughput(
+                args.domain,
+                task,
+                n_steps=args.steps,
+                repeats=args.repeats,
+                environment=environment,
+            )
+            table.add_row(
+                task,
+                environment,
+                f"{r.raw_physics_steps_per_s:.0f}",
+                f"{r.env_physics_steps_per_s:.0f}",
+                f"{r.env_steps_per_s:.0f}",
+                f"{r.ratio:.3f}",
+                f"{r.reset_ms:.1f}",
+            )
+    Console(width=max(Console().width, 110)).print(table)
     print(
-        f"env.step:     {r.env_physics_steps_per_s:10.0f} physics steps/s "
-        f"({r.env_steps_per_s:.0f} env steps/s)"
+        "goals: ratio >= 0.85 without slip (grasp environment); reset < 50 ms. "
+        f"{r.substeps} substeps per env step."
     )
-    print(f"ratio env/raw: {r.ratio:.3f}")
-    print(f"reset: {r.reset_ms:.1f} ms")
     p = prediction_cost(args.horizon)
     print(
         f"slip prediction, horizon {p.horizon}: {1e3 * p.prediction_s:.2f} ms; "
@@ -170,6 +199,37 @@ def _cmd_slip_characterize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_render(args: argparse.Namespace) -> int:
+    from grab_suite import rendering, suite
+
+    rendering.check_video_path(args.out)  # before the episode is run
+    env = suite.load(args.domain, args.task, task_kwargs={"random": args.seed, "split": args.split})
+    ids = [e.id for e in env.task.episodes]
+    if args.episode is not None and args.episode not in ids:
+        raise ValueError(
+            f"unknown episode {args.episode!r} for {args.domain}/{args.task} (split "
+            f"{args.split!r}, {len(ids)} episodes: {', '.join(ids[:3])}, ...)"
+        )
+    fps = rendering.DEFAULT_FPS if args.fps is None else args.fps
+    camera = rendering.DEFAULT_CAMERA if args.camera is None else args.camera
+    frames = rendering.render_episode(
+        env,
+        policy=args.policy,
+        camera=camera,
+        width=rendering.DEFAULT_WIDTH if args.width is None else args.width,
+        height=rendering.DEFAULT_HEIGHT if args.height is None else args.height,
+        fps=fps,
+        episode_id=args.episode,
+        draw_contacts=not args.no_contacts,
+        draw_slip=not args.no_slip,
+        overlay=not args.no_text,
+        max_steps=args.max_steps,
+    )
+    path = rendering.write_video(frames, args.out, fps=fps)
+    print(f"{len(frames)} frames of episode {env.task.episode.id} ({camera} camera): {path}")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="grab-suite", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -240,7 +300,9 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="env.step versus raw mj_step throughput, as a ratio")
     p.add_argument("--domain", default="cube_medium")
-    p.add_argument("--task", default="stabilize_constant_noslip")
+    p.add_argument(
+        "--task", default="stabilize_constant", help="timed with and without slip (_noslip)"
+    )
     p.add_argument("--steps", type=int, default=500, help="control steps per timed run")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--horizon", type=int, default=100, help="slip prediction horizon (steps)")
@@ -260,6 +322,29 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-episodes", type=int, default=None, help="for a quick run")
     p.add_argument("--workers", type=int, default=2)
     p.set_defaults(fn=_cmd_experiment)
+
+    # Defaults of None are grab_suite.rendering's (imported when the command runs).
+    p = sub.add_parser(
+        "render",
+        help="a video of one episode, contacts and predicted slip (segments turning red) "
+        "drawn in; prints its path",
+    )
+    p.add_argument("--domain", required=True, help="e.g. sphere_medium (see `tasks`)")
+    p.add_argument("--task", required=True, help="e.g. stabilize_constant")
+    p.add_argument("--episode", default=None, help="episode id (default: one at random)")
+    p.add_argument("--split", default="all", choices=("all", "train", "test"))
+    p.add_argument("--seed", type=int, default=0, help="draws the episode without --episode")
+    p.add_argument("--policy", default="baseline", help="baseline: the constant initial forces")
+    p.add_argument("--camera", default=None, help="front, close (default) or overview")
+    p.add_argument("--out", required=True, help="video file: .mp4, .mkv, .mov or .gif")
+    p.add_argument("--width", type=int, default=None, help="pixels (default 480)")
+    p.add_argument("--height", type=int, default=None, help="pixels (default 360)")
+    p.add_argument("--fps", type=float, default=None, help="frames per s, at most 100 (30)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after N control steps")
+    p.add_argument("--no-contacts", action="store_true", help="do not draw contacts")
+    p.add_argument("--no-slip", action="store_true", help="do not tint slipping segments")
+    p.add_argument("--no-text", action="store_true", help="no episode, time and force text")
+    p.set_defaults(fn=_cmd_render)
     return parser
 
 
