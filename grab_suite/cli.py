@@ -47,6 +47,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     ):
         table.add_column(column, justify="right")
     noslip = args.task if args.task.endswith("_noslip") else f"{args.task}_noslip"
+    ours: dict[str, object] = {}
     for task in (noslip, noslip.removesuffix("_noslip")):
         for environment in ("grasp", "composer"):
             r = step_throughput(
@@ -65,11 +66,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                 f"{r.ratio:.3f}",
                 f"{r.reset_ms:.1f}",
             )
+            if environment == "grasp":
+                ours[task] = r
     Console(width=max(Console().width, 110)).print(table)
-    print(
-        "goals: ratio >= 0.85 without slip (grasp environment); reset < 50 ms. "
-        f"{r.substeps} substeps per env step."
-    )
+    without, with_slip = ours[noslip], ours[noslip.removesuffix("_noslip")]
+    print(f"ratio env/raw without slip: {without.ratio:.3f} (goal >= 0.85)")
+    print(f"ratio env/raw with slip: {with_slip.ratio:.3f}")
+    print(f"reset: {without.reset_ms:.1f} ms without slip (goal < 50 ms)")
+    print(f"{without.substeps} physics substeps per env step")
     p = prediction_cost(args.horizon)
     print(
         f"slip prediction, horizon {p.horizon}: {1e3 * p.prediction_s:.2f} ms; "

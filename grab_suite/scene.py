@@ -5,11 +5,20 @@ Grasp synthesis (``grab_suite.data.synthetic``) and transfer
 the origin with identity orientation and the object is a free body. This is
 that scene, compiled once per (skeleton, object), with the geom ids and joint
 indices the searches need.
+
+The object is a GRAB object name, a prop entity, or a :class:`PropSpec`: a
+picklable, hashable copy of any prop's MJCF model. A prop entity can be
+attached to one model only, so the generator and the transfer pipeline build
+their scenes from a ``PropSpec`` of a user's prop (a fresh copy per scene, in
+any worker process) and leave the prop itself free for the task.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import dataclasses
+import hashlib
+import xml.etree.ElementTree as ET
+from collections.abc import Mapping, Sequence
 
 import mujoco
 import numpy as np
@@ -20,7 +29,113 @@ from grab_suite.entities import FINGERS, CapsuleHand, GraspArena, HandSkeleton, 
 from grab_suite.entities.kinematics import joint_ranges
 from grab_suite.geometry import min_geom_distance
 
-__all__ = ["GraspScene"]
+__all__ = ["GraspScene", "PropSpec"]
+
+# Digits written for every float of a prop's MJCF copy: 17 significant digits
+# round-trip any IEEE 754 double exactly (IEEE 754-2008, Sec. 5.12.2), so the
+# copy compiles to the same model as the original.
+_XML_PRECISION = 17
+
+
+@dataclasses.dataclass(frozen=True)
+class PropSpec:
+    """A prop's MJCF model as text (plus any asset files): picklable, with a digest.
+
+    Attributes:
+      name: The prop's MJCF model name (an episode's ``object_name``).
+      xml: The prop's own MJCF model (without the model-wide compiler,
+        option, size, visual and statistic sections), every float written
+        with 17 digits.
+      assets: Asset files the model references (file name -> bytes).
+      shape: The prop's ``shape`` label (e.g. ``"cube"``, ``"mesh"``).
+      body: Name of the body holding the geometry.
+      geom: Name of the collision geom.
+    """
+
+    name: str
+    xml: str
+    assets: Mapping[str, bytes]
+    shape: str
+    body: str
+    geom: str
+
+    @classmethod
+    def of(cls, prop: Prop) -> PropSpec:
+        """The spec of ``prop`` (which may be attached elsewhere; it is not modified)."""
+        if not prop.body.name or not prop.geom.name:
+            raise ValueError(
+                f"prop {prop.mjcf_model.model!r}: its body and geom need names to be copied"
+            )
+        return cls(
+            name=prop.mjcf_model.model,
+            xml=_parsable_xml(prop.mjcf_model.to_xml_string(precision=_XML_PRECISION)),
+            assets=dict(prop.mjcf_model.get_assets()),
+            shape=prop.shape,
+            body=prop.body.name,
+            geom=prop.geom.name,
+        )
+
+    def digest(self) -> str:
+        """SHA-256 of the model text, the assets and the shape label."""
+        h = hashlib.sha256()
+        for part in (self.name, self.xml, self.shape, self.body, self.geom):
+            h.update(part.encode())
+            h.update(b"\0")
+        for file in sorted(self.assets):
+            h.update(file.encode())
+            h.update(b"\0")
+            h.update(self.assets[file])
+        return h.hexdigest()
+
+    def build(self, params: physics_defaults.PhysicsParameters | None = None) -> Prop:
+        """A fresh, unattached prop from the spec; ``params``' contact values if given."""
+        prop = _PropCopy(self)
+        if params is not None:
+            physics_defaults.apply_contact([prop.geom], params)
+        return prop
+
+
+# Model-wide MJCF sections: a prop takes them from the model it is attached to
+# (and once attached, its own text shows that model's), so a copy leaves them out.
+_MODEL_WIDE = ("compiler", "option", "size", "visual", "statistic")
+
+
+def _parsable_xml(text: str) -> str:
+    """A prop's own MJCF text, which dm_control's parser reads back.
+
+    The model-wide sections (``_MODEL_WIDE``) are dropped, and so is the root
+    default class ``"/"``, which dm_control writes but refuses to parse: its
+    contents move to the top-level default and references to it are removed
+    (they name the default anyway).
+    """
+    root = ET.fromstring(text)
+    for tag in _MODEL_WIDE:
+        for element in root.findall(tag):
+            root.remove(element)
+    for element in root.iter():
+        if element.tag != "default" and element.get("class") == "/":
+            del element.attrib["class"]
+    for default in root.findall("default"):
+        for inner in default.findall("default"):
+            if inner.get("class") == "/":
+                index = list(default).index(inner)
+                default.remove(inner)
+                default[index:index] = list(inner)
+    return ET.tostring(root, encoding="unicode")
+
+
+class _PropCopy(Prop):
+    """A prop rebuilt from a :class:`PropSpec`."""
+
+    def _build(self, spec: PropSpec) -> None:
+        self._mjcf_root = mjcf.from_xml_string(spec.xml, assets=dict(spec.assets))
+        self._body = self._mjcf_root.find("body", spec.body)
+        self._geom = self._mjcf_root.find("geom", spec.geom)
+        self._shape = spec.shape
+
+    @property
+    def shape(self) -> str:
+        return self._shape
 
 
 class GraspScene:
@@ -29,7 +144,7 @@ class GraspScene:
     def __init__(
         self,
         skeleton: HandSkeleton,
-        prop: Prop | str,
+        prop: Prop | PropSpec | str,
         *,
         params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
         gravity: Sequence[float] | None = None,
@@ -38,12 +153,19 @@ class GraspScene:
 
         Args:
           skeleton: The hand.
-          prop: A prop entity (not attached elsewhere) or a GRAB object name.
+          prop: A prop entity (not attached elsewhere), a ``PropSpec`` (a fresh
+            copy is built, with ``params``' contact values, as ``make_prop``
+            does for a GRAB object) or a GRAB object name.
           params: Physics and contact parameters.
           gravity: Gravity in the wrist frame (m/s^2); zero if None.
         """
         self.hand = CapsuleHand(skeleton, params=params)
-        self.prop = make_prop(prop, params=params) if isinstance(prop, str) else prop
+        if isinstance(prop, str):
+            self.prop = make_prop(prop, params=params)
+        elif isinstance(prop, PropSpec):
+            self.prop = prop.build(params)
+        else:
+            self.prop = prop
         arena = GraspArena(params=params)
         arena.attach(self.hand)  # fixed: the wrist is held (the task's weld)
         arena.add_free_entity(self.prop)

@@ -2,12 +2,15 @@
 
 ``make_task`` wires props and episodes into a :class:`GraspStability` task
 with a fresh arena and one capsule hand per subject; it is the one place the
-named suite tasks are built.
+named suite tasks are built. A prop given without episodes gets synthesised,
+transferred ones (``grab_suite.data.synthetic.synthesize_for_prop``, cached
+on disk), so a convex mesh alone makes a working task.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 from grab_suite.tasks.grasp_stability import (
     ACTION_MODES,
@@ -25,6 +28,7 @@ from grab_suite.tasks.stand_in_grasp import StandInGrasp, close_fingers, stand_i
 
 from grab_suite import physics_defaults
 from grab_suite.data import Episode
+from grab_suite.data.synthetic import synthesize_for_prop
 from grab_suite.entities import CapsuleHand, GraspArena, HandSkeleton, Prop
 from grab_suite.observables.presets import ObservationSettings
 
@@ -58,6 +62,7 @@ def make_task(
     physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
     observation_settings: str | ObservationSettings = "full",
     slip_horizon: int = DEFAULT_SLIP_HORIZON,
+    synthesis: Mapping[str, Any] | None = None,
 ) -> GraspStability:
     """Builds a GraspStability task around any prop(s).
 
@@ -77,6 +82,14 @@ def make_task(
       physics_params: Physics and contact parameters for the whole model.
       observation_settings: Preset name or ``ObservationSettings`` (Table 3.3).
       slip_horizon: Physics steps the slip prediction looks ahead.
+      synthesis: Keyword arguments for ``synthesize_for_prop`` when
+        ``episodes`` is None (``n_subjects``, ``intents``, ``seed``,
+        ``workers``, ``progress``, ``cache``, ``transfer_config``).
+
+    Raises:
+      TypeError: ``prop`` is not a prop or a collection of props.
+      ValueError: a prop without episodes has no usable synthesised grasp, or
+        the episodes do not fit the props.
     """
     if isinstance(prop, Prop):
         props = {prop.mjcf_model.model: prop}
@@ -87,7 +100,15 @@ def make_task(
     if not props or not all(isinstance(p, Prop) for p in props.values()):
         raise TypeError("prop must be a Prop, or a non-empty sequence or mapping of Props")
     if episodes is None:
-        episodes = [stand_in_episode(p, skeleton) for p in props.values()]
+        kwargs = {"skeleton": skeleton, "params": physics_params, **(synthesis or {})}
+        episodes = [
+            # Under a mapping the task knows the prop by its key.
+            e.replace(object_name=key, id=f"{e.subject}_{key}_{e.intent}")
+            if key != e.object_name
+            else e
+            for key, p in props.items()
+            for e in synthesize_for_prop(p, **kwargs)
+        ]
     episodes = list(episodes)
     skeletons: dict[str, HandSkeleton] = {}
     for episode in episodes:

@@ -609,6 +609,7 @@ class GraspStability(composer.Task):
         )
         self._lost = False
         self._diverged = False
+        self._force_cache = (float("nan"), 0.0)  # the model may be the last episode's
         self._warnings_at_reset = self._divergence_warnings(physics)
         self._force_sum = 0.0
         self._steps = 0

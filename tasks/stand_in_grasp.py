@@ -1,7 +1,10 @@
 """Stand-in grasps: a grasp made in code around any prop, with a still wrist.
 
-For a prop that has no recorded or synthetic episodes (a user's own mesh),
-``stand_in_episode`` makes one:
+``make_task`` gives a prop without episodes synthesised, transferred episodes
+(``grab_suite.data.synthetic.synthesize_for_prop``: human-like grasps along
+moving wrist trajectories). ``stand_in_episode`` is the simpler, instant
+alternative, for tests and quick looks at a prop: one episode whose grasp is
+made as follows, held on a still wrist, without transfer:
 
 1. The hand is held still with the palm facing up (``STAND_IN_WRIST_QUAT``);
    the grasp is computed in the wrist frame.

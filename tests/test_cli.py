@@ -74,5 +74,7 @@ def test_synthesize_and_transfer_cli(tmp_path, capsys):
 def test_bench_prints_ratio(capsys):
     assert cli.main(["bench", "--steps", "20", "--repeats", "1"]) == 0
     out = capsys.readouterr().out
-    ratio = float(out.split("ratio env/raw:")[1].split()[0])
-    assert ratio > 0
+    for label in ("ratio env/raw without slip:", "ratio env/raw with slip:"):
+        ratio = float(out.split(label)[1].split()[0])
+        assert 0 < ratio < 2
+    assert float(out.split("reset:")[1].split()[0]) > 0

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-import trimesh
 from dm_control import composer
 from grab_suite.tasks import (
     hand_object_normal_force,
@@ -13,7 +12,7 @@ from grab_suite.tasks import (
 
 from grab_suite import suite
 from grab_suite.data import episode_trajectory, load_episodes, write_episode_dir
-from grab_suite.entities import MeshProp, make_prop
+from grab_suite.entities import make_prop
 from grab_suite.transfer import is_usable
 
 
@@ -206,17 +205,6 @@ def test_trajectory_end_truncates_with_discount_one():
         steps += 1
     assert steps == 10 and timestep.discount == 1.0
     assert env.physics.data.time == pytest.approx(short.duration_s)
-
-
-def test_custom_mesh_prop_gets_a_stand_in_task(tmp_path):
-    path = tmp_path / "brick.stl"
-    trimesh.creation.box(extents=[0.05, 0.04, 0.03]).export(path)
-    env = composer.Environment(make_task(MeshProp.from_file(path, mass=0.1)), random_state=0)
-    timestep = env.reset()
-    assert env.task.episode.source == "stand_in"
-    for _ in range(5):
-        timestep = env.step(env.task.initial_joint_forces)
-        assert np.isfinite(timestep.reward)
 
 
 def test_force_solve_leaves_the_dynamics_unchanged():

@@ -22,45 +22,104 @@ built to exercise every stage of the real pipeline:
 
 Every episode is a pure function of ``(config.seed, subject, object, intent)``,
 so any sample can be regenerated on its own and compared with the shipped file.
+
+**Any convex prop.** The object may also be a prop entity (a user's
+``MeshProp``, a ``Cube`` of another size, ...) or its ``PropSpec``. Its grasp
+types come from a size class derived from its geometry (``size_class``: its
+largest bounding-box extent against ``SIZE_CLASS_BOUNDS``, which reproduces
+the size word of every GRAB object); a GRAB-shaped prop keeps the GRAB
+orientation rules, any other prop is grasped across its narrowest
+bounding-box axis. Its episodes are labelled ``source="stand_in"`` (the
+episode format's source for grasps made in code around a user's prop, whose
+object may be any prop) with the generator settings in
+``metadata["synthetic_config"]`` and the prop's geometry in
+``metadata["prop"]``. ``synthesize_for_prop`` synthesises, transfers and
+caches a prop's episodes; it is what ``grab_suite.tasks.make_task`` uses for a
+prop without episodes. A prop identical to a GRAB object (``make_prop(name)``
+with default parameters) is treated as that object, so its episodes are
+those of the shipped set.
+
+**Cache.** ``synthesize_for_prop`` keeps its result (every attempted episode,
+transferred, and the synthesis failures) in an episode directory under
+``$GRAB_SUITE_CACHE`` (default ``$XDG_CACHE_HOME/grab_suite`` or
+``~/.cache/grab_suite``), in ``props/<name>-<key>``. The key hashes the prop's
+MJCF model (mesh, mass and inertia included; contact values normalised, as
+the scenes and the task set their own), the
+generator configuration, the subjects' skeleton, the transfer key and
+``CACHE_VERSION``. An entry is written into a temporary directory and renamed
+into place, so readers see a whole entry or none; an entry that cannot be
+read is regenerated with a warning.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
+import mujoco
 import numpy as np
+from dm_control import mjcf
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation, Slerp
 from tqdm import tqdm
 
-from grab_suite.data.episode import INTENTS, OBJECT_NAMES, Episode
+from grab_suite import physics_defaults
+from grab_suite.data.episode import (
+    INTENTS,
+    OBJECT_NAMES,
+    Episode,
+    load_episodes,
+    read_manifest,
+    write_episode_dir,
+)
 from grab_suite.data.retarget import fit_joint_angles
 from grab_suite.data.trajectory import WristTrajectory
-from grab_suite.entities import FINGERS, HandSkeleton
+from grab_suite.entities import FINGERS, PROP_SIZES, PROP_TYPES, HandSkeleton, Prop, make_prop
 from grab_suite.entities.kinematics import forward_kinematics, joint_ranges
 from grab_suite.entities.skeleton import KEYPOINT_NAMES
 from grab_suite.geometry import min_geom_distance, rotation_aligning, wxyz, xyzw
-from grab_suite.scene import GraspScene
+from grab_suite.scene import GraspScene, PropSpec
 from grab_suite.transfer.force_closure import (
     external_wrench,
     object_contacts,
     solve_force_closure,
 )
-from grab_suite.transfer.pipeline import DEFAULT_OVERGRIP
+from grab_suite.transfer.pipeline import (
+    DEFAULT_OVERGRIP,
+    TransferConfig,
+    is_usable,
+    transfer_episodes,
+    transfer_key,
+)
 
 __all__ = [
+    "CACHE_ENV_VAR",
+    "CACHE_VERSION",
     "GRASP_TYPES",
     "HAND_BREADTH_MM",
     "HAND_LENGTH_MM",
+    "SIZE_CLASS_BOUNDS",
     "Subject",
     "SyntheticConfig",
+    "cache_dir",
     "make_subjects",
+    "prop_extents",
+    "size_class",
     "synthesize_episode",
     "synthesize_episodes",
+    "synthesize_for_prop",
 ]
+
+log = logging.getLogger(__name__)
 
 # Adult hand length (wrist crease to middle fingertip) and breadth (across the
 # knuckles), mean and SD in mm: Pheasant & Haslegrave (2006), "Bodyspace:
@@ -89,6 +148,23 @@ _GRASPS_BY_SIZE = {
     "large": ("precision5", "power"),
 }
 
+
+def _size_bounds() -> tuple[float, float]:
+    """Midpoints between neighbouring GRAB size classes (``PROP_SIZES``)."""
+    by_class = {c: [sizes[c] for sizes in PROP_SIZES.values()] for c in _GRASPS_BY_SIZE}
+    return (
+        0.5 * (max(by_class["small"]) + min(by_class["medium"])),
+        0.5 * (max(by_class["medium"]) + min(by_class["large"])),
+    )
+
+
+# Size-class bounds (m) on a prop's largest bounding-box extent: halfway
+# between the GRAB/ContactDB classes of ``PROP_SIZES`` (small 0.04; medium
+# 0.08; large 0.10-0.12): small below 0.06 m, medium below 0.09 m, large from
+# 0.09 m. The largest extent of every GRAB object is its characteristic size
+# (edge or diameter), so every GRAB object falls in the class of its name.
+SIZE_CLASS_BOUNDS: tuple[float, float] = _size_bounds()
+
 # Closing paths in joint space (rad): each finger moves from its open pose to
 # its closed pose as s goes from 0 to 1. Finger order: abduction, MCP, PIP,
 # DIP; thumb: CMC abduction, CMC flexion, MCP, IP.
@@ -111,6 +187,18 @@ _PALM_CLEARANCE_STEP = 0.002
 _PALM_CLEARANCE_STEPS = 30  # contact distance of a correct contact (m), half the solimp width
 _SCAN_STEPS = 60
 _BISECTIONS = 24
+
+
+# Environment variable naming the cache root of ``synthesize_for_prop``.
+CACHE_ENV_VAR = "GRAB_SUITE_CACHE"
+# Version of the cached result: part of every cache key, raised whenever the
+# generator or this module's use of transfer changes what a prop's episodes are.
+CACHE_VERSION = 1
+# Subjects per prop in ``synthesize_for_prop``: two (a woman and a man of
+# ``make_subjects``) x the four GRAB intents, eight attempts, of which about
+# half transfer as usable grasps for a medium object (the shipped set's yield
+# for cube_medium and cylinder_medium is 20 of 40), in 10-20 s on one core.
+DEFAULT_PROP_SUBJECTS = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,16 +254,22 @@ def _rng(*keys: object) -> np.random.Generator:
     return np.random.default_rng(int.from_bytes(digest[:8], "little"))
 
 
+def _hand_size_mm(skeleton: HandSkeleton) -> tuple[float, float]:
+    """Hand length (wrist to middle fingertip) and breadth (across the knuckles), mm."""
+    length = 1e3 * np.linalg.norm(skeleton.keypoint("middle_tip"))
+    breadth = 1e3 * (
+        skeleton.keypoint("index_mcp")[1]
+        - skeleton.keypoint("pinky_mcp")[1]
+        + skeleton.radii[4 + 1]
+        + skeleton.radii[16 + 1]
+    )
+    return float(length), float(breadth)
+
+
 def make_subjects(config: SyntheticConfig = SyntheticConfig()) -> list[Subject]:
     """The synthetic subjects: alternating women and men, sizes from ``HAND_*_MM``."""
     base = HandSkeleton.default()
-    base_length = 1e3 * np.linalg.norm(base.keypoint("middle_tip"))
-    base_breadth = 1e3 * (
-        base.keypoint("index_mcp")[1]
-        - base.keypoint("pinky_mcp")[1]
-        + base.radii[4 + 1]
-        + base.radii[16 + 1]
-    )
+    base_length, base_breadth = _hand_size_mm(base)
     subjects = []
     for i in range(config.n_subjects):
         gender = "female" if i % 2 == 0 else "male"
@@ -188,6 +282,68 @@ def make_subjects(config: SyntheticConfig = SyntheticConfig()) -> list[Subject]:
         skeleton = HandSkeleton(base.keypoints * scale, base.radii * sy, f"syn_s{i + 1}")
         subjects.append(Subject(f"syn_s{i + 1}", gender, length, breadth, skeleton))
     return subjects
+
+
+# -- prop geometry ------------------------------------------------------------
+
+
+def prop_extents(prop: Prop | PropSpec) -> np.ndarray:
+    """(3,) extents (m) of a prop's collision geom along its body's x, y, z axes.
+
+    The axis-aligned bounding box in the body frame, from the compiled model
+    (MuJoCo's geom sizes and mesh vertices; box, sphere, ellipsoid, cylinder,
+    capsule and mesh geoms).
+
+    Raises:
+      ValueError: the geom is of another type.
+    """
+    spec = prop if isinstance(prop, PropSpec) else PropSpec.of(prop)
+    copy = spec.build()
+    physics = mjcf.Physics.from_mjcf_model(copy.mjcf_model)
+    mujoco.mj_kinematics(physics.model.ptr, physics.data.ptr)
+    model = physics.model
+    geom = int(physics.bind(copy.geom).element_id)
+    body = physics.bind(copy.body)
+    body_mat = body.xmat.reshape(3, 3)
+    rot = body_mat.T @ physics.data.geom_xmat[geom].reshape(3, 3)
+    pos = body_mat.T @ (physics.data.geom_xpos[geom] - body.xpos)
+    size = model.geom_size[geom]
+    kind = mujoco.mjtGeom(int(model.geom_type[geom]))
+    if kind == mujoco.mjtGeom.mjGEOM_MESH:
+        mesh = int(model.geom_dataid[geom])
+        start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+        points = pos + model.mesh_vert[start : start + count].astype(np.float64) @ rot.T
+        return np.ptp(points, axis=0)
+    if kind == mujoco.mjtGeom.mjGEOM_BOX:
+        half = np.abs(rot) @ size
+    elif kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+        half = np.full(3, size[0])
+    elif kind == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
+        half = np.sqrt((rot * size) ** 2 @ np.ones(3))
+    elif kind in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):
+        axis = np.abs(rot[:, 2])
+        radial = np.sqrt(np.clip(1.0 - axis**2, 0.0, 1.0))
+        if kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            radial = np.ones(3)  # the hemispherical caps reach a radius along every axis
+        half = size[0] * radial + size[1] * axis
+    else:
+        raise ValueError(
+            f"prop {spec.name!r}: its geom is a {kind.name}; extents are defined for box, "
+            f"sphere, ellipsoid, cylinder, capsule and mesh geoms"
+        )
+    return 2.0 * half
+
+
+def size_class(prop: Prop | PropSpec | Sequence[float] | np.ndarray) -> str:
+    """``"small"``, ``"medium"`` or ``"large"``: the largest extent against ``SIZE_CLASS_BOUNDS``.
+
+    ``prop`` is a prop or its spec, or its extents (``prop_extents``).
+    """
+    extents = prop_extents(prop) if isinstance(prop, (Prop, PropSpec)) else np.asarray(prop)
+    largest = float(np.max(extents))
+    if largest < SIZE_CLASS_BOUNDS[0]:
+        return "small"
+    return "medium" if largest < SIZE_CLASS_BOUNDS[1] else "large"
 
 
 # -- grasp synthesis ----------------------------------------------------------
@@ -280,13 +436,66 @@ def _solve_for_distance(
     return 0.5 * (lo + hi)
 
 
-def _object_quat(object_name: str, direction: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Object orientation: its x axis along the opposition ``direction``, random roll."""
+@dataclasses.dataclass(frozen=True)
+class _Target:
+    """How an object is grasped.
+
+    Attributes:
+      name: The object's name (a GRAB object name or a prop's model name).
+      size: Size class, a key of ``_GRASPS_BY_SIZE``.
+      width: The object's extent (m) along ``axis``: the aperture a precision
+        grasp must open to.
+      axis: The object's body axis put along the thumb-finger opposition.
+      pyramid: A square pyramid: its base is turned towards the palm.
+      spec: The prop's spec, or None for a GRAB object built by name.
+      extents: The prop's ``prop_extents``, or None for a GRAB object.
+    """
+
+    name: str
+    size: str
+    width: float
+    axis: tuple[float, float, float]
+    pyramid: bool
+    spec: PropSpec | None = None
+    extents: tuple[float, float, float] | None = None
+
+
+def _grab_target(model: GraspScene, object_name: str) -> _Target:
+    """A GRAB object: its size word, its edge or diameter, its x axis."""
+    width = model.prop.edge if hasattr(model.prop, "edge") else model.prop.diameter
+    return _Target(
+        name=object_name,
+        size=object_name.split("_")[1],
+        width=float(width),
+        axis=(1.0, 0.0, 0.0),
+        pyramid=object_name.startswith("pyramid"),
+    )
+
+
+def _prop_target(spec: PropSpec) -> _Target:
+    """Any prop: size class from its extents; GRAB shapes across x, others across the narrowest."""
+    extents = prop_extents(spec)
+    axis_index = 0 if spec.shape in PROP_TYPES else int(np.argmin(extents))
+    axis = [0.0, 0.0, 0.0]
+    axis[axis_index] = 1.0
+    return _Target(
+        name=spec.name,
+        size=size_class(extents),
+        width=float(extents[axis_index]),
+        axis=(axis[0], axis[1], axis[2]),
+        pyramid=spec.shape == "pyramid",
+        spec=spec,
+        extents=(float(extents[0]), float(extents[1]), float(extents[2])),
+    )
+
+
+def _object_quat(target: _Target, direction: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Object orientation: its grasp axis along the opposition ``direction``, random roll."""
     roll = Rotation.from_rotvec(
         direction / np.linalg.norm(direction) * rng.uniform(-np.pi / 6, np.pi / 6)
     )
-    rot = roll * rotation_aligning([1.0, 0, 0], direction)
-    if object_name.startswith("pyramid"):
+    rot = roll * rotation_aligning(list(target.axis), direction)
+    if target.pyramid:
         # The pyramid's base (-z) faces the palm (+z of the object away from it).
         rot = rot * Rotation.from_rotvec([0, 0, rng.uniform(-np.pi / 4, np.pi / 4)])
     return wxyz(rot.as_quat())
@@ -295,7 +504,7 @@ def _object_quat(object_name: str, direction: np.ndarray, rng: np.random.Generat
 def _synthesize_grasp(
     model: GraspScene,
     skeleton: HandSkeleton,
-    object_name: str,
+    target: _Target,
     grasp_type: str,
     rng: np.random.Generator,
     offset: tuple[float, float] = (0.0, 0.0),
@@ -306,13 +515,13 @@ def _synthesize_grasp(
     in m), towards the thumb when the centred object is out of its reach.
     """
     fingers = GRASP_TYPES[grasp_type]
-    size = model.prop.edge if hasattr(model.prop, "edge") else model.prop.diameter
+    size = target.width
     q = np.zeros(20)
     if grasp_type == "power":
         # Object against the palm (wrist frame: below it), fingers wrap it.
         centre = model.physics.bind(model.hand.palm_geom).pos.copy()
         centre[:2] += offset
-        quat = _object_quat(object_name, np.array([0.0, 1.0, 0.0]), rng)
+        quat = _object_quat(target, np.array([0.0, 1.0, 0.0]), rng)
         low, high = centre[2] - 0.3, centre[2]
         for _ in range(40):
             mid = 0.5 * (low + high)
@@ -348,7 +557,7 @@ def _synthesize_grasp(
             return None
         a, b = best
         pos = 0.5 * (a + b)
-        quat = _object_quat(object_name, b - a, rng)
+        quat = _object_quat(target, b - a, rng)
     model.place(pos, quat)
     model.physics.forward()
     # A large object between thumb and fingertips may reach into the palm:
@@ -561,23 +770,68 @@ def _holds(model: GraspScene, grasp: dict, gravity: np.ndarray) -> bool:
 # -- episodes -----------------------------------------------------------------
 
 
+@functools.cache
+def _grab_spec(object_name: str) -> PropSpec:
+    """The spec of a GRAB object built with default parameters."""
+    return PropSpec.of(make_prop(object_name))
+
+
+def _resolve(obj: str | Prop | PropSpec) -> str | PropSpec:
+    """A GRAB object name, or the spec of any other prop.
+
+    A prop identical to a GRAB object built by name (same MJCF model and
+    shape) resolves to that name, so it gets that object's episodes.
+    """
+    if isinstance(obj, str):
+        if obj not in OBJECT_NAMES:
+            raise ValueError(f"unknown object {obj!r}; valid: {', '.join(OBJECT_NAMES)}")
+        return obj
+    if isinstance(obj, Prop):
+        obj = PropSpec.of(obj)
+    if not isinstance(obj, PropSpec):
+        raise TypeError(
+            f"object must be a GRAB object name, a Prop or a PropSpec, got {type(obj).__name__}"
+        )
+    if obj.name in OBJECT_NAMES and obj == _grab_spec(obj.name):
+        return obj.name
+    return obj
+
+
+def _config_metadata(config: SyntheticConfig) -> dict:
+    """The generator settings as JSON-ready values."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
 def synthesize_episode(
     subject: Subject,
-    object_name: str,
+    obj: str | Prop | PropSpec,
     intent: str,
     config: SyntheticConfig = SyntheticConfig(),
     *,
     model: GraspScene | None = None,
 ) -> Episode:
-    """One synthetic episode, a pure function of its arguments."""
-    if object_name not in OBJECT_NAMES:
-        raise ValueError(f"unknown object {object_name!r}; valid: {', '.join(OBJECT_NAMES)}")
+    """One synthetic episode, a pure function of its arguments.
+
+    Args:
+      subject: Whose hand.
+      obj: A GRAB object name, or any convex prop (an entity, which is not
+        modified or attached, or its ``PropSpec``).
+      intent: One of ``INTENTS``.
+      config: Generator settings (``config.objects`` is not used here).
+      model: A scene of this subject's hand and this object to reuse.
+
+    Raises:
+      ValueError: an unknown object name or intent.
+      RuntimeError: no grasp of the object holds it.
+    """
+    resolved = _resolve(obj)
+    object_name = resolved if isinstance(resolved, str) else resolved.name
     if intent not in INTENTS:
         raise ValueError(f"unknown intent {intent!r}; valid: {', '.join(INTENTS)}")
     rng = _rng(config.seed, subject.id, object_name, intent)
-    model = model or GraspScene(subject.skeleton, object_name)
-    size = object_name.split("_")[1]
-    options = list(_GRASPS_BY_SIZE[size])
+    model = model or GraspScene(subject.skeleton, resolved)
+    target = _grab_target(model, resolved) if isinstance(resolved, str) else _prop_target(resolved)
+    options = list(_GRASPS_BY_SIZE[target.size])
     rng.shuffle(options)
     # People orient the hand so that the grasp holds: a grasp and a starting
     # wrist orientation are accepted together once the true (error-free)
@@ -587,7 +841,7 @@ def synthesize_episode(
     for grasp_type in [*options, "power"]:
         offsets = _POWER_OFFSETS if grasp_type == "power" else ((0.0, 0.0),)
         for offset in offsets:
-            grasp = _synthesize_grasp(model, subject.skeleton, object_name, grasp_type, rng, offset)
+            grasp = _synthesize_grasp(model, subject.skeleton, target, grasp_type, rng, offset)
             if grasp is None:
                 continue
             for _ in range(_ORIENTATION_TRIES):
@@ -617,12 +871,36 @@ def synthesize_episode(
         np.arange(len(wrist_pos)) / config.frame_rate, wrist_pos, wrist_quat
     )
     fingers = np.array([f in grasp["contacts"] for f in FINGERS])
+    metadata = {
+        "generator": "grab_suite.data.synthetic",
+        "seed": config.seed,
+        "gender": subject.gender,
+        "hand_length_mm": round(subject.hand_length_mm, 3),
+        "hand_breadth_mm": round(subject.hand_breadth_mm, 3),
+        "grasp_type": grasp["grasp_type"],
+        "injected_errors": errors,
+        "max_linear_acceleration_m_s2": trajectory.max_linear_acceleration,
+        "max_angular_acceleration_rad_s2": trajectory.max_angular_acceleration,
+    }
+    if target.spec is not None:
+        metadata["synthetic_config"] = _config_metadata(config)
+        metadata["prop"] = {
+            "name": target.name,
+            "shape": target.spec.shape,
+            "size_class": target.size,
+            "extents_m": list(target.extents or ()),
+            "grasp_axis": list(target.axis),
+            "grasp_width_m": target.width,
+            "mjcf_sha256": target.spec.digest(),
+        }
     return Episode(
         id=f"{subject.id}_{object_name}_{intent}",
         subject=subject.id,
         object_name=object_name,
         intent=intent,
-        source="synthetic",
+        # The episode format labels grasps made in code around a user's own
+        # prop "stand_in"; only GRAB objects can be "synthetic".
+        source="synthetic" if target.spec is None else "stand_in",
         frame_rate=config.frame_rate,
         skeleton=subject.skeleton,
         initial_qpos=fit.qpos,
@@ -632,32 +910,22 @@ def synthesize_episode(
         wrist_quat=wrist_quat / np.linalg.norm(wrist_quat, axis=1, keepdims=True),
         fingers_in_contact=fingers,
         fit_error_mm=1e3 * fit.rms_error_m,
-        metadata={
-            "generator": "grab_suite.data.synthetic",
-            "seed": config.seed,
-            "gender": subject.gender,
-            "hand_length_mm": round(subject.hand_length_mm, 3),
-            "hand_breadth_mm": round(subject.hand_breadth_mm, 3),
-            "grasp_type": grasp["grasp_type"],
-            "injected_errors": errors,
-            "max_linear_acceleration_m_s2": trajectory.max_linear_acceleration,
-            "max_angular_acceleration_rad_s2": trajectory.max_angular_acceleration,
-        },
+        metadata=metadata,
     )
 
 
 def _synthesize_group(
-    config: SyntheticConfig, subject_index: int, object_name: str, intents: Sequence[str]
+    config: SyntheticConfig, subject: Subject, obj: str | PropSpec, intents: Sequence[str]
 ) -> list[Episode | str]:
     """Episodes of one subject and object (one compiled model); errors as strings."""
-    subject = make_subjects(config)[subject_index]
-    model = GraspScene(subject.skeleton, object_name)
+    model = GraspScene(subject.skeleton, obj)
+    name = obj if isinstance(obj, str) else obj.name
     out: list[Episode | str] = []
     for intent in intents:
         try:
-            out.append(synthesize_episode(subject, object_name, intent, config, model=model))
+            out.append(synthesize_episode(subject, obj, intent, config, model=model))
         except RuntimeError as e:
-            out.append(f"{subject.id}_{object_name}_{intent}: {e}")
+            out.append(f"{subject.id}_{name}_{intent}: {e}")
     return out
 
 
@@ -666,7 +934,8 @@ def synthesize_episodes(
     *,
     workers: int = 1,
     progress: bool = True,
-    only: Sequence[tuple[int, str, str]] | None = None,
+    only: Sequence[tuple[int, str | Prop | PropSpec, str]] | None = None,
+    subjects: Sequence[Subject] | None = None,
 ) -> tuple[list[Episode], list[str]]:
     """All episodes of ``config`` (subject x object x intent), or just ``only``.
 
@@ -674,12 +943,16 @@ def synthesize_episodes(
       config: What to generate.
       workers: Processes to use; the result does not depend on it.
       progress: Show a progress bar.
-      only: (subject index, object, intent) triples to generate instead of all.
+      only: (subject index, object, intent) triples to generate instead of
+        all; the object is a GRAB object name or any convex prop (an entity
+        or its ``PropSpec``; props are matched by their MJCF model name).
+      subjects: The subjects that the indices refer to; ``make_subjects(config)``
+        if None.
 
     Returns:
       The episodes in job order, and a line for each one that failed.
     """
-
+    subjects = make_subjects(config) if subjects is None else list(subjects)
     jobs = (
         only
         if only is not None
@@ -690,20 +963,30 @@ def synthesize_episodes(
             for intent in config.intents
         ]
     )
+    objects: dict[str, str | PropSpec] = {}
     groups: dict[tuple[int, str], list[str]] = {}
     for i, obj, intent in jobs:
-        groups.setdefault((i, obj), []).append(intent)
+        resolved = _resolve(obj)
+        name = resolved if isinstance(resolved, str) else resolved.name
+        if objects.setdefault(name, resolved) != resolved:
+            raise ValueError(f"two different objects are named {name!r}")
+        if not 0 <= i < len(subjects):
+            raise ValueError(f"subject index {i} out of range for {len(subjects)} subjects")
+        groups.setdefault((i, name), []).append(intent)
     bar = tqdm(total=len(jobs), desc="synthesize", unit="ep", disable=not progress)
     results: dict[tuple[int, str], list[Episode | str]] = {}
     if workers <= 1:
-        for (i, obj), intents in groups.items():
-            results[(i, obj)] = _synthesize_group(config, i, obj, intents)
+        for (i, name), intents in groups.items():
+            results[(i, name)] = _synthesize_group(config, subjects[i], objects[name], intents)
             bar.update(len(intents))
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
             futures = {
-                pool.submit(_synthesize_group, config, i, obj, intents): (i, obj)
-                for (i, obj), intents in groups.items()
+                pool.submit(_synthesize_group, config, subjects[i], objects[name], intents): (
+                    i,
+                    name,
+                )
+                for (i, name), intents in groups.items()
             }
             for future in as_completed(futures):
                 key = futures[future]
@@ -716,3 +999,233 @@ def synthesize_episodes(
         for item in results[key]:
             (failures if isinstance(item, str) else episodes).append(item)
     return episodes, failures
+
+
+# -- any prop: synthesis + transfer, cached -----------------------------------
+
+
+def cache_dir() -> str:
+    """The root of ``synthesize_for_prop``'s cache.
+
+    ``$GRAB_SUITE_CACHE`` if set, else ``$XDG_CACHE_HOME/grab_suite``, else
+    ``~/.cache/grab_suite`` (the XDG Base Directory Specification's default
+    cache home).
+    """
+    explicit = os.environ.get(CACHE_ENV_VAR)
+    if explicit:
+        return os.path.abspath(os.path.expanduser(explicit))
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "grab_suite")
+
+
+def _skeleton_digest(skeleton: HandSkeleton) -> str:
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(skeleton.keypoints, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(skeleton.radii, dtype=np.float64).tobytes())
+    h.update(skeleton.name.encode())
+    return h.hexdigest()
+
+
+def _subject_of(skeleton: HandSkeleton) -> Subject:
+    """A subject with a given hand (id: the skeleton's name; gender unrecorded)."""
+    length, breadth = _hand_size_mm(skeleton)
+    return Subject(skeleton.name, "unspecified", length, breadth, skeleton)
+
+
+def _cache_key(
+    target: str | PropSpec,
+    config: SyntheticConfig,
+    subjects: Sequence[Subject],
+    key: str,
+) -> str:
+    """SHA-256 of everything that shapes ``synthesize_for_prop``'s result."""
+    if isinstance(target, str):
+        prop = target
+    else:
+        # Contact values are overwritten by the scenes' (and the task's), so
+        # they are normalised out: the same mesh hashes the same.
+        prop = PropSpec.of(target.build(physics_defaults.DEFAULT)).digest()
+    payload = {
+        "version": CACHE_VERSION,
+        "prop": prop,
+        "config": _config_metadata(config),
+        "subjects": [
+            [s.id, s.gender, s.hand_length_mm, s.hand_breadth_mm, _skeleton_digest(s.skeleton)]
+            for s in subjects
+        ],
+        "transfer_key": key,
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+def _load_cached(path: str, key: str, tkey: str) -> tuple[list[Episode], list[str]] | None:
+    """A cache entry's episodes and failures; None (with a warning if broken) if unusable."""
+    if not os.path.isdir(path):
+        return None
+    try:
+        manifest = read_manifest(path)
+        report = manifest["report"]
+        if report.get("cache_key") != key:
+            raise ValueError(f"its key is {report.get('cache_key')!r}, not {key!r}")
+        episodes = load_episodes(path)
+        if len(episodes) != manifest["n_episodes"]:
+            raise ValueError(
+                f"it has {len(episodes)} episodes but its manifest lists {manifest['n_episodes']}"
+            )
+        stale = [e.id for e in episodes if e.transfer_key != tkey]
+        if stale:
+            raise ValueError(f"episodes {stale[:3]} were not transferred with key {tkey}")
+        failures = [str(f) for f in report["failed"]]
+    except (OSError, ValueError, KeyError, TypeError) as e:  # EpisodeFormatError is a ValueError
+        warnings.warn(
+            f"grab_suite cache entry {path} is unreadable ({type(e).__name__}: {e}); "
+            f"regenerating it",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return None
+    return episodes, failures
+
+
+def _store_cached(
+    path: str, episodes: Sequence[Episode], failures: Sequence[str], report: dict
+) -> None:
+    """Writes an entry into a temporary directory, then renames it into place."""
+    parent = os.path.dirname(path)
+    try:
+        os.makedirs(parent, exist_ok=True)
+        tmp = tempfile.mkdtemp(dir=parent, prefix=".tmp-")
+    except OSError as e:
+        warnings.warn(f"cannot write the grab_suite cache in {parent}: {e}", stacklevel=3)
+        return
+    try:
+        write_episode_dir(tmp, episodes, report={**report, "failed": list(failures)})
+        if os.path.isdir(path):
+            shutil.rmtree(path, ignore_errors=True)  # a broken entry being replaced
+        try:
+            os.rename(tmp, path)
+        except OSError:
+            if not os.path.isdir(path):
+                raise
+            # Another process stored the same entry first; theirs stands.
+    except OSError as e:
+        warnings.warn(f"cannot write the grab_suite cache entry {path}: {e}", stacklevel=3)
+    finally:
+        if os.path.isdir(tmp):
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def synthesize_for_prop(
+    prop: Prop | PropSpec,
+    *,
+    n_subjects: int = DEFAULT_PROP_SUBJECTS,
+    intents: Sequence[str] = INTENTS,
+    seed: int = 0,
+    skeleton: HandSkeleton | None = None,
+    transfer_config: TransferConfig = TransferConfig(),
+    params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
+    workers: int = 1,
+    progress: bool = True,
+    cache: bool | str | os.PathLike[str] = True,
+) -> list[Episode]:
+    """Synthesises and transfers episodes of any convex prop; returns the usable ones.
+
+    One episode per subject and intent is synthesised (``synthesize_episode``)
+    and transferred (``grab_suite.transfer.transfer_episodes``); those whose
+    grasp transfer found infeasible are left out. The prop is not modified or
+    attached, so it can go into a task afterwards.
+
+    Args:
+      prop: The object: a prop entity or its ``PropSpec``. Its episodes'
+        ``object_name`` is its MJCF model name.
+      n_subjects: Synthetic subjects (``make_subjects``: alternating women and
+        men); ignored if ``skeleton`` is given.
+      intents: GRAB intents to synthesise, one episode each per subject.
+      seed: The generator's root seed.
+      skeleton: If given, a single subject with this hand (id: its name).
+      transfer_config: Transfer parameters.
+      params: Physics and contact parameters of the transfer (use the task's).
+      workers: Processes for synthesis and transfer; the result does not
+        depend on it.
+      progress: Show progress bars.
+      cache: True: use the cache in ``cache_dir()``; a path: use that cache
+        root instead; False: neither read nor write a cache.
+
+    Returns:
+      The usable episodes, in subject-then-intent order.
+
+    Raises:
+      ValueError: no episode is usable (the message names the prop and gives
+        each attempt's failure), or a bad argument.
+    """
+    spec = prop if isinstance(prop, PropSpec) else PropSpec.of(prop)
+    target = _resolve(spec)
+    intents = tuple(intents)
+    unknown = [i for i in intents if i not in INTENTS]
+    if unknown or not intents:
+        raise ValueError(f"intents must be a non-empty subset of {INTENTS}, got {intents!r}")
+    if skeleton is None and n_subjects < 1:
+        raise ValueError(f"n_subjects must be at least 1, got {n_subjects!r}")
+    config = SyntheticConfig(
+        seed=seed,
+        n_subjects=1 if skeleton is not None else n_subjects,
+        objects=(spec.name,),
+        intents=intents,
+    )
+    subjects = make_subjects(config) if skeleton is None else [_subject_of(skeleton)]
+    tkey = transfer_key(transfer_config, params)
+    key = _cache_key(target, config, subjects, tkey)
+    path = None
+    if cache is not False:
+        root = cache_dir() if cache is True else os.fspath(cache)
+        path = os.path.join(root, "props", f"{spec.name}-{key[:20]}")
+    cached = _load_cached(path, key, tkey) if path is not None else None
+    if cached is not None:
+        log.info("prop %r: %d cached episodes from %s", spec.name, len(cached[0]), path)
+        episodes, failures = cached
+    else:
+        jobs = [(i, target, intent) for i in range(len(subjects)) for intent in intents]
+        episodes, failures = synthesize_episodes(
+            config, workers=workers, progress=progress, only=jobs, subjects=subjects
+        )
+        episodes = transfer_episodes(
+            episodes,
+            transfer_config,
+            params,
+            workers=workers,
+            progress=progress,
+            props=None if isinstance(target, str) else target,
+        )
+        if path is not None:
+            report = {
+                "cache_key": key,
+                "cache_version": CACHE_VERSION,
+                "prop": spec.name,
+                "synthetic_config": _config_metadata(config),
+                "transfer_key": tkey,
+            }
+            _store_cached(path, episodes, failures, report)
+    usable = [e for e in episodes if e.transferred and is_usable(e, tkey)]
+    if not usable:
+        reasons = [*failures]
+        reasons += [
+            f"{e.id}: {e.metadata.get('transfer', {}).get('reason', 'not transferred')}"
+            for e in episodes
+        ]
+        try:
+            extents = prop_extents(spec)
+            shape = (
+                f"largest extent {100 * float(extents.max()):.1f} cm, "
+                f"size class {size_class(extents)!r}"
+            )
+        except ValueError as e:
+            shape = str(e)
+        raise ValueError(
+            f"prop {spec.name!r} ({shape}): none of the {len(subjects) * len(intents)} "
+            f"synthesised grasps ({len(subjects)} subject(s) x {len(intents)} intent(s)) is "
+            f"usable:\n  "
+            + "\n  ".join(reasons)
+            + "\nTry more subjects or intents, a lighter prop (mass=...), or one that fits "
+            "a hand (GRAB objects span 4-12 cm)."
+        )
+    return usable

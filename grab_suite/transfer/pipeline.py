@@ -21,6 +21,12 @@ key hashes every parameter that shaped it (contact parameters and transfer
 configuration), so loaders can tell whether a stored transfer still applies.
 An infeasible grasp keeps ``corrected_qpos = None`` and records why; task
 sets leave it out.
+
+An episode of a GRAB object is transferred on the object its name builds; an
+episode of any other prop (a user's mesh, ``object_name`` its MJCF model name)
+needs that prop, passed as ``prop=`` (``props=`` for a batch): the scene is
+built on a copy of it (``grab_suite.scene.PropSpec``), so the prop itself can
+still go into a task.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
@@ -40,9 +46,15 @@ from tqdm import tqdm
 
 from grab_suite import physics_defaults
 from grab_suite.data import Episode, episode_trajectory
-from grab_suite.data.episode import load_episodes, read_manifest, write_episode_dir
+from grab_suite.data.episode import (
+    OBJECT_NAMES,
+    load_episodes,
+    read_manifest,
+    write_episode_dir,
+)
+from grab_suite.entities import Prop
 from grab_suite.geometry import quat_to_mat
-from grab_suite.scene import GraspScene
+from grab_suite.scene import GraspScene, PropSpec
 from grab_suite.transfer.adaptation import AdaptationConfig, adapt_pose
 from grab_suite.transfer.balancing import BalanceConfig, balance_grasp
 from grab_suite.transfer.force_closure import external_wrench
@@ -157,14 +169,59 @@ def _rejected(
     )
 
 
+def _scene_object(episode: Episode, prop: Prop | PropSpec | None) -> str | PropSpec:
+    """What the episode's scene is built on: its GRAB object name or a copy of ``prop``."""
+    if prop is None:
+        if episode.object_name not in OBJECT_NAMES:
+            raise ValueError(
+                f"episode {episode.id!r}: object {episode.object_name!r} is not a GRAB object; "
+                f"pass its prop (prop=...) to transfer it"
+            )
+        return episode.object_name
+    spec = prop if isinstance(prop, PropSpec) else PropSpec.of(prop)
+    if spec.name != episode.object_name:
+        raise ValueError(
+            f"episode {episode.id!r} is of object {episode.object_name!r}, but the prop "
+            f"given is {spec.name!r}"
+        )
+    return spec
+
+
+def _props_by_name(
+    props: Prop | PropSpec | Iterable[Prop | PropSpec] | None,
+) -> dict[str, PropSpec]:
+    """Specs keyed by model name; two different props of one name are refused."""
+    if props is None:
+        return {}
+    if isinstance(props, (Prop, PropSpec)):
+        props = [props]
+    specs: dict[str, PropSpec] = {}
+    for prop in props:
+        spec = prop if isinstance(prop, PropSpec) else PropSpec.of(prop)
+        if specs.setdefault(spec.name, spec) != spec:
+            raise ValueError(f"two different props are named {spec.name!r}")
+    return specs
+
+
 def transfer_episode(
     episode: Episode,
     config: TransferConfig = TransferConfig(),
     params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
+    *,
+    prop: Prop | PropSpec | None = None,
 ) -> Episode:
-    """Adapts, balances and overgrips one episode's grasp; returns the updated episode."""
+    """Adapts, balances and overgrips one episode's grasp; returns the updated episode.
+
+    Args:
+      episode: The episode (its grasp and the first frame of its trajectory).
+      config: Transfer parameters.
+      params: Physics and contact parameters (applied to the object too).
+      prop: The episode's object, if it is not a GRAB object (its MJCF model
+        name must be the episode's ``object_name``). It is copied, not attached.
+    """
     apparent_g, alpha = wrist_frame_loads(episode, np.asarray(params.gravity))
-    scene = GraspScene(episode.skeleton, episode.object_name, params=params, gravity=apparent_g)
+    target = _scene_object(episode, prop)
+    scene = GraspScene(episode.skeleton, target, params=params, gravity=apparent_g)
     adaptation = adapt_pose(
         scene, episode.initial_qpos, episode.object_pos, episode.object_quat, config.adaptation
     )
@@ -226,10 +283,13 @@ def transfer_episode(
 
 
 def _transfer_one(
-    episode: Episode, config: TransferConfig, params: physics_defaults.PhysicsParameters
+    episode: Episode,
+    config: TransferConfig,
+    params: physics_defaults.PhysicsParameters,
+    prop: PropSpec | None = None,
 ) -> Episode:
     try:
-        return transfer_episode(episode, config, params)
+        return transfer_episode(episode, config, params, prop=prop)
     except Exception as e:  # one bad episode must not stop a batch; it is recorded
         log.warning("transfer of %s failed: %s", episode.id, e)
         return _rejected(
@@ -244,15 +304,31 @@ def transfer_episodes(
     *,
     workers: int = 1,
     progress: bool = True,
+    props: Prop | PropSpec | Iterable[Prop | PropSpec] | None = None,
 ) -> list[Episode]:
-    """Transfers many episodes (in order), with a progress bar and worker processes."""
+    """Transfers many episodes (in order), with a progress bar and worker processes.
+
+    ``props`` are the objects of episodes that are not of GRAB objects, matched
+    by MJCF model name (see ``transfer_episode``).
+    """
+    specs: Mapping[str, PropSpec] = _props_by_name(props)
+    missing = sorted(
+        {e.object_name for e in episodes if e.object_name not in OBJECT_NAMES} - set(specs)
+    )
+    if missing:
+        raise ValueError(
+            f"episodes of objects {missing} need their props (props=...) to be transferred"
+        )
     if workers <= 1:
         return [
-            _transfer_one(e, config, params)
+            _transfer_one(e, config, params, specs.get(e.object_name))
             for e in tqdm(episodes, desc="transfer", unit="ep", disable=not progress)
         ]
     with ProcessPoolExecutor(workers) as pool:
-        futures = [pool.submit(_transfer_one, e, config, params) for e in episodes]
+        futures = [
+            pool.submit(_transfer_one, e, config, params, specs.get(e.object_name))
+            for e in episodes
+        ]
         return [f.result() for f in tqdm(futures, desc="transfer", unit="ep", disable=not progress)]
 
 
