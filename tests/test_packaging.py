@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 _CHECK = """
 import json, sys
 from importlib import resources
-import grab_suite, grab_suite.tasks
+import grab_suite, grab_suite.tasks, grab_suite.agents.ppo
 text = resources.files("grab_suite.mjcf_assets").joinpath("default_skeleton.json").read_text()
 print(json.dumps({"grab_suite": grab_suite.__file__, "tasks": grab_suite.tasks.__file__,
                   "skeleton": json.loads(text)["name"]}))

@@ -1,0 +1,444 @@
+"""Acting: the acme `PPOActor`, the `Batch` of experience, and collectors.
+
+Every batch is reproducible from ``(config.seed, batch_index)`` alone: each environment
+is reseeded with a seed derived from ``(config.seed, batch_index, env_index)`` and
+reset, and its sampling noise comes from its own generator seeded from the same triple.
+Nothing carries over between batches (episodes still running at the batch's end are
+cut and bootstrapped), so a collector holds no state worth checkpointing, and another
+collector (e.g. one on Ray workers) that follows the same recipe produces the same
+batch. One caveat for bit-identity: `LocalCollector` evaluates the networks on the
+``[num_envs, D]`` stack of observations per step, and float32 matmuls can round
+differently for other stack sizes, so a distributed collector must gather one step's
+observations into the same stack before evaluating the policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, NamedTuple, Protocol
+
+import dm_env
+import numpy as np
+import torch
+from dm_control import composer
+from dm_control.rl import control
+
+from grab_suite._acme import acme
+from grab_suite.agents.ppo.config import PPOConfig
+from grab_suite.agents.ppo.networks import PPONetworks, make_networks
+
+__all__ = [
+    "MODES",
+    "PHYSICS_ERRORS",
+    "POLICY_VARIABLES",
+    "Batch",
+    "Collector",
+    "LocalCollector",
+    "PPOActor",
+    "PolicyStep",
+    "batch_seeds",
+    "collect_batch",
+    "derive_seed",
+    "reseed",
+]
+
+_log = logging.getLogger(__name__)
+
+# "sample": u ~ pi(. | s), for collecting experience; "eval": u = mean of pi(. | s).
+MODES = ("sample", "eval")
+# Exceptions from env.step that end the episode (as a termination) instead of the batch.
+PHYSICS_ERRORS: tuple[type[BaseException], ...] = (control.PhysicsError,)
+# The variables an actor pulls from a VariableSource (see PPOLearner.get_variables).
+POLICY_VARIABLES = "policy"
+
+# Seed streams (distinct non-zero keys: numpy's SeedSequence pads with zeros, so
+# trailing zero keys would collide).
+_COLLECT_STREAM = 1
+_ENV_STREAM = 3
+_NOISE_STREAM = 4
+
+
+def derive_seed(*keys: int) -> int:
+    """A 32-bit seed derived from integer keys (numpy's SeedSequence hash)."""
+    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1, np.uint32)[0])
+
+
+def batch_seeds(seed: int, batch_index: int, num_envs: int) -> list[int]:
+    """One seed per environment for batch ``batch_index`` of a run seeded ``seed``."""
+    return [derive_seed(seed, _COLLECT_STREAM, batch_index, i) for i in range(num_envs)]
+
+
+def reseed(env: dm_env.Environment, seed: int) -> None:
+    """Reseeds ``env``'s episode-initialisation RNG (takes effect at the next reset).
+
+    Supports `composer.Environment` (``env.random_state``), dm_control's
+    `control.Environment` (``env.task.random``) and any environment with its own
+    ``reseed(seed)`` method (e.g. test fakes).
+
+    Raises:
+      TypeError: for any other environment.
+    """
+    if isinstance(env, composer.Environment):
+        env.random_state.seed(seed)
+    elif isinstance(env, control.Environment):
+        env.task.random.seed(seed)
+    elif callable(getattr(env, "reseed", None)):
+        env.reseed(seed)
+    else:
+        raise TypeError(
+            f"cannot reseed a {type(env).__name__}: expected a dm_control composer."
+            "Environment, a dm_control.rl.control.Environment, or an environment with a "
+            "reseed(seed) method"
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class Batch:
+    """Time-major experience ``[T, N, ...]`` (T steps of N environments) and episode stats.
+
+    Step t of environment n: the policy saw ``observations[t, n]`` (raw, flat), sampled
+    ``actions[t, n]`` (normalised, unclipped u) with ``log_probs[t, n]`` and valued the
+    state ``values[t, n]``; the environment answered ``rewards[t, n]`` (unscaled) and
+    ``discounts[t, n]`` (0 on termination and on a physics error, 1 otherwise, truncation
+    included). ``episode_ends[t, n]`` marks an episode's last step; the environment is
+    then reset, so ``observations[t + 1, n]`` starts a new episode. ``next_values[t, n]``
+    is V of the observation the step returned: ``values[t + 1, n]`` inside an episode,
+    V(last observation) at an episode's end (0 after a physics error), and V(s_T) at the
+    batch's cut.
+    """
+
+    observations: torch.Tensor  # [T, N, observation_size] float32
+    actions: torch.Tensor  # [T, N, action_size] float32
+    log_probs: torch.Tensor  # [T, N] float32
+    values: torch.Tensor  # [T, N] float32
+    rewards: torch.Tensor  # [T, N] float32
+    discounts: torch.Tensor  # [T, N] float32
+    episode_ends: torch.Tensor  # [T, N] bool
+    next_values: torch.Tensor  # [T, N] float32
+    episode_returns: torch.Tensor  # [E] float64, undiscounted, of episodes that ended
+    episode_lengths: torch.Tensor  # [E] int64, steps of those episodes
+    num_physics_errors: int  # steps that raised one of the recoverable errors
+
+    @property
+    def num_steps(self) -> int:
+        """T."""
+        return int(self.rewards.shape[0])
+
+    @property
+    def num_envs(self) -> int:
+        """N."""
+        return int(self.rewards.shape[1])
+
+    def stats(self) -> dict[str, float]:
+        """Episode statistics (NaN when no episode ended in the batch)."""
+        returns = self.episode_returns
+        lengths = self.episode_lengths.to(torch.float64)
+        ended = returns.numel() > 0
+        return {
+            "episodes": float(returns.numel()),
+            "episode_return_mean": float(returns.mean()) if ended else float("nan"),
+            "episode_return_min": float(returns.min()) if ended else float("nan"),
+            "episode_return_max": float(returns.max()) if ended else float("nan"),
+            "episode_length_mean": float(lengths.mean()) if ended else float("nan"),
+            "physics_errors": float(self.num_physics_errors),
+        }
+
+
+class PolicyStep(NamedTuple):
+    """One batched policy evaluation (normalised units)."""
+
+    actions: torch.Tensor  # u [N, action_size]
+    log_probs: torch.Tensor  # log pi(u | s) [N]
+    values: torch.Tensor  # V(s) [N]
+
+
+class _Transition(NamedTuple):
+    observation: torch.Tensor  # s_t, raw flat [D]
+    step: PolicyStep  # u_t, log pi(u_t | s_t), V(s_t), unbatched
+    reward: float
+    discount: float
+    end: bool
+    next_value: float  # V(s_{t+1}) of the observation the step returned
+
+
+class PPOActor(acme.core.Actor):
+    """Acts with a `PPONetworks` policy; optionally records what it sees.
+
+    ``mode="sample"`` draws u ~ N(mean, std) with its own seeded generator;
+    ``mode="eval"`` takes u = mean. `select_action` returns env actions in the action
+    spec's dtype (float64 for dm_control), always within its bounds. With
+    ``record=True``, `select_action` + `observe` append transitions to a buffer that
+    `take_trajectory` returns as a ``[T, 1]`` `Batch` (the acme-loop way of collecting;
+    `collect_batch` is the faster batched way).
+    """
+
+    def __init__(
+        self,
+        networks: PPONetworks,
+        *,
+        mode: str = "sample",
+        seed: int = 0,
+        variable_source: acme.core.VariableSource | None = None,
+        record: bool = False,
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"unknown actor mode {mode!r}; valid: {', '.join(MODES)}")
+        self.networks = networks
+        self.mode = mode
+        self.record = record
+        self._generator = torch.Generator().manual_seed(seed)
+        self._variable_source = variable_source
+        self._pending: tuple[torch.Tensor, PolicyStep] | None = None
+        self._transitions: list[_Transition] = []
+        self._episode_returns: list[float] = []
+        self._episode_lengths: list[int] = []
+        self._episode_return = 0.0
+        self._episode_length = 0
+
+    @torch.no_grad()
+    def policy_step(self, obs_flat: torch.Tensor, noise: torch.Tensor | None = None) -> PolicyStep:
+        """u, log pi(u | s), V(s) for raw flat observations ``[N, D]``.
+
+        In sample mode ``u = mean + std * noise`` with standard-normal ``noise``
+        ``[N, action_size]`` (drawn from this actor's generator when None); in eval mode
+        u = mean and ``noise`` is ignored.
+        """
+        distribution = self.networks.distribution(obs_flat)
+        if self.mode == "sample":
+            if noise is None:
+                noise = torch.randn(distribution.mean.shape, generator=self._generator)
+            actions = distribution.mean + distribution.stddev * noise  # u = mu(s) + sigma*eps
+        else:
+            actions = distribution.mean  # u = mu(s)
+        # log pi(u|s) = sum_i log N(u_i; mu_i, sigma_i), of the unclipped u
+        log_probs = distribution.log_prob(actions).sum(-1)
+        return PolicyStep(actions, log_probs, self.networks.value(obs_flat))
+
+    def select_action(self, observation: Any) -> np.ndarray:
+        """The env action for one observation (remembered for `observe` when recording)."""
+        obs_flat = self.networks.flatten(observation).unsqueeze(0)
+        step = self.policy_step(obs_flat)
+        self._pending = (obs_flat[0], PolicyStep(*(x[0] for x in step)))
+        return self.networks.to_env_action(step.actions[0])
+
+    def observe_first(self, timestep: dm_env.TimeStep) -> None:
+        """Starts an episode (its first observation reaches `select_action` directly)."""
+        self._pending = None
+        self._episode_return = 0.0
+        self._episode_length = 0
+
+    def observe(self, action: Any, next_timestep: dm_env.TimeStep) -> None:
+        """Records the transition of the last `select_action` when ``record`` is on."""
+        if not self.record:
+            return
+        if self._pending is None:
+            raise RuntimeError("observe() without a preceding select_action(): nothing to record")
+        obs_flat, step = self._pending
+        self._pending = None
+        reward = float(next_timestep.reward)
+        discount = float(next_timestep.discount)
+        end = next_timestep.last()
+        with torch.no_grad():
+            next_obs = self.networks.flatten(next_timestep.observation).unsqueeze(0)
+            next_value = float(self.networks.value(next_obs)[0])
+        self._transitions.append(_Transition(obs_flat, step, reward, discount, end, next_value))
+        self._episode_return += reward
+        self._episode_length += 1
+        if end:
+            self._episode_returns.append(self._episode_return)
+            self._episode_lengths.append(self._episode_length)
+
+    def update(self, wait: bool = False) -> None:
+        """Pulls the policy variables from the variable source, if there is one."""
+        if self._variable_source is not None:
+            (variables,) = self._variable_source.get_variables([POLICY_VARIABLES])
+            self.networks.load_variables(variables)
+
+    def take_trajectory(self) -> Batch:
+        """The recorded transitions as a ``[T, 1]`` `Batch`; clears the buffer."""
+        transitions, count = self._transitions, len(self._transitions)
+        observations = torch.zeros(count, 1, self.networks.observation_size)
+        actions = torch.zeros(count, 1, self.networks.action_size)
+        for t, transition in enumerate(transitions):
+            observations[t, 0] = transition.observation
+            actions[t, 0] = transition.step.actions
+
+        def column(values: list[Any], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+            return torch.tensor(values, dtype=dtype).reshape(count, 1)
+
+        batch = Batch(
+            observations=observations,
+            actions=actions,
+            log_probs=column([float(x.step.log_probs) for x in transitions]),
+            values=column([float(x.step.values) for x in transitions]),
+            rewards=column([x.reward for x in transitions]),
+            discounts=column([x.discount for x in transitions]),
+            episode_ends=column([x.end for x in transitions], torch.bool),
+            next_values=column([x.next_value for x in transitions]),
+            episode_returns=torch.tensor(self._episode_returns, dtype=torch.float64),
+            episode_lengths=torch.tensor(self._episode_lengths, dtype=torch.int64),
+            num_physics_errors=0,
+        )
+        self._transitions = []
+        self._episode_returns = []
+        self._episode_lengths = []
+        return batch
+
+
+def collect_batch(
+    envs: Sequence[dm_env.Environment],
+    actor: PPOActor,
+    steps_per_env: int,
+    seeds: Sequence[int],
+    *,
+    recoverable_errors: tuple[type[BaseException], ...] = PHYSICS_ERRORS,
+) -> Batch:
+    """Steps every environment ``steps_per_env`` times with ``actor``; see `Batch`.
+
+    Environment ``i`` is first reseeded from ``seeds[i]`` and reset; its sampling noise
+    comes from a generator seeded from ``seeds[i]`` too. A step that raises one of
+    ``recoverable_errors`` (dm_control's PhysicsError by default) is counted, recorded
+    as a termination (reward 0, discount 0, episode end) and followed by a reset.
+    """
+    if len(seeds) != len(envs):
+        raise ValueError(f"{len(envs)} environments but {len(seeds)} seeds")
+    networks = actor.networks
+    num_envs, horizon = len(envs), steps_per_env
+    noise = []  # per environment [T, action_size], so that each env's noise is its own
+    timesteps = []
+    for env, seed in zip(envs, seeds):
+        reseed(env, derive_seed(seed, _ENV_STREAM))
+        generator = torch.Generator().manual_seed(derive_seed(seed, _NOISE_STREAM))
+        noise.append(torch.randn(horizon, networks.action_size, generator=generator))
+        timesteps.append(env.reset())
+    b_noise = torch.stack(noise, dim=1)  # [T, N, action_size]
+    obs = torch.stack([networks.flatten(ts.observation) for ts in timesteps])
+
+    b_obs = torch.zeros(horizon, num_envs, networks.observation_size)
+    b_actions = torch.zeros(horizon, num_envs, networks.action_size)
+    b_log_probs = torch.zeros(horizon, num_envs)
+    b_values = torch.zeros(horizon, num_envs)
+    b_rewards = np.zeros((horizon, num_envs), dtype=np.float32)
+    b_discounts = np.zeros((horizon, num_envs), dtype=np.float32)
+    b_ends = np.zeros((horizon, num_envs), dtype=bool)
+    last_observations: dict[tuple[int, int], torch.Tensor] = {}  # (t, env) -> s_{t+1} at an end
+    episode_returns: list[float] = []
+    episode_lengths: list[int] = []
+    running_return = [0.0] * num_envs
+    running_length = [0] * num_envs
+    physics_errors = 0
+
+    for t in range(horizon):
+        step = actor.policy_step(obs, b_noise[t])
+        env_actions = networks.to_env_action(step.actions)
+        b_obs[t], b_actions[t], b_log_probs[t], b_values[t] = obs, *step
+        next_rows: list[torch.Tensor] = []
+        for i, env in enumerate(envs):
+            try:
+                timestep = env.step(env_actions[i])
+            except recoverable_errors as error:
+                physics_errors += 1
+                _log.warning("environment %d raised %r at step %d; resetting it", i, error, t)
+                reward, discount, end = 0.0, 0.0, True
+            else:
+                reward, discount, end = float(timestep.reward), float(timestep.discount), False
+                if timestep.last():
+                    end = True
+                    last_observations[t, i] = networks.flatten(timestep.observation)
+            running_return[i] += reward
+            running_length[i] += 1
+            if end:
+                episode_returns.append(running_return[i])
+                episode_lengths.append(running_length[i])
+                running_return[i], running_length[i] = 0.0, 0
+                timestep = env.reset()
+            b_rewards[t, i], b_discounts[t, i], b_ends[t, i] = reward, discount, end
+            next_rows.append(networks.flatten(timestep.observation))
+        obs = torch.stack(next_rows)
+
+    b_episode_ends = torch.from_numpy(b_ends)
+    with torch.no_grad():
+        b_next_values = torch.empty(horizon, num_envs)
+        b_next_values[:-1] = b_values[1:]  # inside an episode V(s_{t+1}) is the next step's V
+        b_next_values[-1] = networks.value(obs)  # V(s_T) at the batch's cut
+        b_next_values[b_episode_ends] = 0.0  # after a physics error (discount 0 anyway)
+        if last_observations:  # V(last observation) at episode ends: bootstrap on truncation
+            index = tuple(torch.tensor(list(last_observations)).T)
+            b_next_values[index] = networks.value(torch.stack(list(last_observations.values())))
+
+    return Batch(
+        observations=b_obs,
+        actions=b_actions,
+        log_probs=b_log_probs,
+        values=b_values,
+        rewards=torch.from_numpy(b_rewards),
+        discounts=torch.from_numpy(b_discounts),
+        episode_ends=b_episode_ends,
+        next_values=b_next_values,
+        episode_returns=torch.tensor(episode_returns, dtype=torch.float64),
+        episode_lengths=torch.tensor(episode_lengths, dtype=torch.int64),
+        num_physics_errors=physics_errors,
+    )
+
+
+class Collector(Protocol):
+    """Produces batch ``batch_index`` of a run from the learner's policy variables.
+
+    Implementations must give the same `Batch` for the same variables, batch index and
+    seed (see the module docstring), wherever their environments run.
+    """
+
+    @property
+    def environment_spec(self) -> acme.specs.EnvironmentSpec:
+        """The spec of the environments collected from."""
+        ...
+
+    def collect(self, variables: Mapping[str, np.ndarray], batch_index: int) -> Batch:
+        """The batch for ``variables`` (`PPOLearner.get_variables(["policy"])[0]`)."""
+        ...
+
+    def close(self) -> None:
+        """Releases the environments."""
+        ...
+
+
+class LocalCollector:
+    """`Collector` stepping ``config.num_envs`` environments in this process."""
+
+    def __init__(
+        self,
+        env_factory: Callable[[], dm_env.Environment],
+        config: PPOConfig,
+        *,
+        recoverable_errors: tuple[type[BaseException], ...] = PHYSICS_ERRORS,
+    ) -> None:
+        self._config = config
+        self._recoverable_errors = recoverable_errors
+        self._envs = [env_factory() for _ in range(config.num_envs)]
+        self._spec = acme.make_environment_spec(self._envs[0])
+        self._actor = PPOActor(make_networks(self._spec, config), mode="sample")
+
+    @property
+    def environment_spec(self) -> acme.specs.EnvironmentSpec:
+        return self._spec
+
+    @property
+    def environments(self) -> tuple[dm_env.Environment, ...]:
+        return tuple(self._envs)
+
+    def collect(self, variables: Mapping[str, np.ndarray], batch_index: int) -> Batch:
+        self._actor.networks.load_variables(variables)
+        seeds = batch_seeds(self._config.seed, batch_index, self._config.num_envs)
+        return collect_batch(
+            self._envs,
+            self._actor,
+            self._config.steps_per_env,
+            seeds,
+            recoverable_errors=self._recoverable_errors,
+        )
+
+    def close(self) -> None:
+        for env in self._envs:
+            env.close()
