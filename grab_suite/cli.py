@@ -234,6 +234,71 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _overrides(items: Sequence[str]) -> dict[str, object]:
+    import json
+
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set takes KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from grab_suite.runs import RunSpec, load_run_spec, train_run
+
+    if args.resume is not None:
+        out = args.resume
+        spec = load_run_spec(out)
+    else:
+        if args.out is None:
+            raise ValueError("train needs --out RUN (or --resume RUN)")
+        out = args.out
+        spec = RunSpec.for_config(
+            args.config,
+            domain=args.domain,
+            task=args.task,
+            action_space=args.action_space,
+            slip_horizon=args.slip_horizon,
+        )
+    path = train_run(
+        out,
+        spec,
+        num_batches=args.batches,
+        workers=args.workers,
+        ray_address=args.ray_address,
+        resume=args.resume is not None,
+        seed=args.seed,
+        **_overrides(args.set),
+    )
+    print(f"run: {path}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from grab_suite.runs import evaluate_run, pretrained_run
+
+    if (args.run is None) == (not args.pretrained):
+        raise ValueError("evaluate needs exactly one of --run RUN and --pretrained")
+    run = pretrained_run() if args.pretrained else args.run
+    splits = [args.split] + ([] if args.no_train or args.split == "train" else ["train"])
+    out = evaluate_run(
+        run,
+        args.out,
+        splits=splits,
+        reflex=not args.no_reflex,
+        workers=args.workers,
+        max_episodes=args.max_episodes,
+    )
+    print(f"report: {out}/report.md")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="grab-suite", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -349,6 +414,42 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-slip", action="store_true", help="do not tint slipping segments")
     p.add_argument("--no-text", action="store_true", help="no episode, time and force text")
     p.set_defaults(fn=_cmd_render)
+
+    p = sub.add_parser(
+        "train", help="PPO on a named task: progress bar, CSV + TensorBoard, checkpoints"
+    )
+    p.add_argument("--domain", default="all")
+    p.add_argument("--task", default="stabilize_exponential")
+    p.add_argument("--config", default="improved", help="thesis, improved or quick")
+    p.add_argument("--out", default=None, help="run directory")
+    p.add_argument("--resume", default=None, metavar="RUN", help="continue RUN exactly")
+    p.add_argument("--batches", type=int, default=None, help="total batches (config's default)")
+    p.add_argument("--workers", type=int, default=1, help="Ray rollout workers (1: local)")
+    p.add_argument("--ray-address", default=None, help="join this Ray cluster")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument(
+        "--action-space", default=None, choices=("grip", "joint"), help="default by config"
+    )
+    p.add_argument("--slip-horizon", type=int, default=None, help="physics steps (100)")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="a PPOConfig field"
+    )
+    p.set_defaults(fn=_cmd_train)
+
+    p = sub.add_parser(
+        "evaluate",
+        help="a run (or the shipped policy) and the slip reflex against the constant-force "
+        "baseline and its overgrip sweep: evaluation.json, report.md, figures",
+    )
+    p.add_argument("--run", default=None, help="run directory")
+    p.add_argument("--pretrained", action="store_true", help="the policy shipped in the package")
+    p.add_argument("--split", default="test", choices=("test", "train", "all"))
+    p.add_argument("--no-train", action="store_true", help="skip the train-split histograms")
+    p.add_argument("--no-reflex", action="store_true", help="skip the slip reflex")
+    p.add_argument("--out", default="reports/evaluation")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--max-episodes", type=int, default=None, help="per split, for quick runs")
+    p.set_defaults(fn=_cmd_evaluate)
     return parser
 
 

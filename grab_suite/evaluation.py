@@ -1,0 +1,590 @@
+"""Evaluating a controller against the constant-force baseline (thesis Sec. 4.3).
+
+``run_actor`` replays every usable episode of a split once, in id order, with
+an acme ``Actor`` driving a residual-action task, and records the task's
+``episode_metrics``. ``compare`` sets a controller's records beside the
+baseline's (the zero residual, i.e. the initial forces held constant) and the
+constant-force overgrip sweep:
+
+* the mean change in stable duration, in s and in % of the baseline mean,
+  with a bootstrap 95% confidence interval of the % change (scipy);
+* the fraction of episodes that improved;
+* the Pearson correlation of the change with the baseline duration (the
+  thesis found r = -0.69: its policies helped short grasps and hurt long ones);
+* the Pareto margin: the controller's mean duration over the sweep's
+  duration at the controller's mean grip force (linear interpolation between
+  sweep points ordered by force), minus one. Positive means that the
+  controller buys stability that squeezing harder at constant force does not.
+
+Actors are built in each worker by a picklable ``make_actor(spec)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+from scipy import stats
+from tqdm import tqdm
+
+from grab_suite._acme import acme
+from grab_suite.data import Episode, load_episodes
+from grab_suite.transfer import is_usable
+
+__all__ = [
+    "ActorFactory",
+    "BaselineActor",
+    "EpisodeResult",
+    "compare",
+    "pareto_curve",
+    "run_actor",
+    "write_json",
+]
+
+ActorFactory = Callable[[acme.specs.EnvironmentSpec], acme.core.Actor]
+
+# Resamples of the bootstrap confidence interval (scipy.stats.bootstrap).
+_BOOTSTRAP_RESAMPLES = 10_000
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeResult:
+    """One episode under one controller (the task's ``episode_metrics`` and more)."""
+
+    episode_id: str
+    object_name: str
+    subject: str
+    intent: str
+    stable_duration_s: float
+    relative_duration: float
+    held_to_end: bool
+    mean_grip_force_N: float
+    physics_diverged: bool
+    episode_return: float
+    steps: int
+
+
+class BaselineActor(acme.core.Actor):
+    """The constant-force baseline: a zero residual (the initial forces held)."""
+
+    def __init__(self, spec: acme.specs.EnvironmentSpec) -> None:
+        self._zero = np.zeros(spec.actions.shape, dtype=spec.actions.dtype)
+
+    def select_action(self, observation: Any) -> np.ndarray:
+        return self._zero.copy()
+
+    def observe_first(self, timestep) -> None:
+        pass
+
+    def observe(self, action, next_timestep) -> None:
+        pass
+
+    def update(self, wait: bool = False) -> None:
+        pass
+
+
+def _run_chunk(
+    make_actor: ActorFactory,
+    domain: str,
+    task: str,
+    episodes: list[Episode],
+    task_kwargs: Mapping[str, Any],
+    wrap: Callable[[Any], Any] | None = None,
+    action_mode: str = "residual",
+) -> list[EpisodeResult]:
+    from grab_suite import suite
+
+    try:  # one thread per worker process: the workers are the parallelism
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+    env = suite.load(
+        domain,
+        task,
+        task_kwargs={
+            **task_kwargs,
+            "episodes": episodes,
+            "action_mode": action_mode,
+            "random": 0,
+        },
+    )
+    if wrap is not None:
+        env = wrap(env)
+    actor = make_actor(acme.make_environment_spec(env))
+    results = []
+    for episode in episodes:
+        env.task.select_episode(episode.id)
+        timestep = env.reset()
+        actor.observe_first(timestep)
+        total, steps = 0.0, 0
+        while not timestep.last():
+            action = actor.select_action(timestep.observation)
+            timestep = env.step(action)
+            actor.observe(action, next_timestep=timestep)
+            total += float(timestep.reward)
+            steps += 1
+        m = env.task.episode_metrics
+        results.append(
+            EpisodeResult(
+                episode_id=episode.id,
+                object_name=episode.object_name,
+                subject=episode.subject,
+                intent=episode.intent,
+                stable_duration_s=float(m["stable_duration_s"]),
+                relative_duration=float(m["relative_duration"]),
+                held_to_end=bool(m["held_to_end"]),
+                mean_grip_force_N=float(m["mean_grip_force_N"]),
+                physics_diverged=bool(m["physics_diverged"]),
+                episode_return=total,
+                steps=steps,
+            )
+        )
+    env.close()
+    return results
+
+
+def run_actor(
+    make_actor: ActorFactory,
+    *,
+    domain: str = "all",
+    task: str = "stabilize_exponential",
+    split: str = "test",
+    source: str | os.PathLike[str] | Sequence[Episode] | None = None,
+    max_episodes: int | None = None,
+    workers: int = 1,
+    progress: bool = True,
+    task_kwargs: Mapping[str, Any] | None = None,
+    wrap: Callable[[Any], Any] | None = None,
+    action_mode: str = "residual",
+) -> list[EpisodeResult]:
+    """Runs every usable episode of a split once with an actor.
+
+    Args:
+      make_actor: Builds the actor from the environment spec; picklable when
+        ``workers > 1`` (a module-level class or ``functools.partial``).
+      domain, task: The named task (its observations are the actor's inputs).
+      split: ``train``, ``test`` or ``all`` (of a directory or the embedded set).
+      source: Episode directory, or the episodes (None: the embedded set).
+      max_episodes: Keep the first N usable episodes by id (quick runs).
+      workers: Processes; results do not depend on it.
+      progress: Show a progress bar.
+      task_kwargs: More ``suite.load`` task kwargs (not ``episodes``,
+        ``action_mode`` or ``random``, which this sets).
+      wrap: Wraps the task environment (e.g. ``FingerGripAction``); picklable.
+      action_mode: The task's action mode (the baseline and reflex actors
+        need ``residual``).
+
+    Returns:
+      One ``EpisodeResult`` per episode, sorted by episode id.
+    """
+    from grab_suite import suite
+
+    if source is None or isinstance(source, (str, os.PathLike)):
+        source = load_episodes(source, split=split)
+    objects = set(suite.OBJECT_DOMAINS) if domain == "all" else {domain}
+    episodes = sorted(
+        (e for e in source if is_usable(e) and e.object_name in objects), key=lambda e: e.id
+    )
+    if max_episodes is not None:
+        episodes = episodes[:max_episodes]
+    if not episodes:
+        raise ValueError(f"no usable episodes to evaluate for domain {domain!r}, split {split!r}")
+    kwargs = dict(task_kwargs or {})
+    clash = sorted({"episodes", "action_mode", "random"} & set(kwargs))
+    if clash:
+        raise TypeError(f"run_actor sets task_kwargs {clash} itself")
+    # Chunks of consecutive episodes keep one subject's or object's model
+    # compiled across them.
+    n_chunks = max(1, min(len(episodes), 4 * workers))
+    chunks = [list(c) for c in np.array_split(np.array(episodes, dtype=object), n_chunks)]
+    bar = tqdm(total=len(episodes), desc="evaluate", unit="ep", disable=not progress)
+    results: list[EpisodeResult] = []
+    if workers <= 1:
+        for chunk in chunks:
+            results += _run_chunk(make_actor, domain, task, chunk, kwargs, wrap, action_mode)
+            bar.update(len(chunk))
+    else:
+        with ProcessPoolExecutor(workers) as pool:
+            futures = [
+                (
+                    pool.submit(_run_chunk, make_actor, domain, task, c, kwargs, wrap, action_mode),
+                    len(c),
+                )
+                for c in chunks
+            ]
+            for future, n in futures:
+                results += future.result()
+                bar.update(n)
+    bar.close()
+    return sorted(results, key=lambda r: r.episode_id)
+
+
+def pareto_curve(sweep: Mapping[float, Sequence[Any]]) -> tuple[np.ndarray, np.ndarray]:
+    """(mean grip force N, mean stable duration s) of each overgrip, ordered by force.
+
+    ``sweep`` maps an overgrip to its per-episode records (anything with
+    ``mean_grip_force_N`` and ``stable_duration_s``, e.g. ``BaselineRecord``).
+    """
+    points = sorted(
+        (
+            float(np.mean([r.mean_grip_force_N for r in records])),
+            float(np.mean([r.stable_duration_s for r in records])),
+        )
+        for records in sweep.values()
+    )
+    force, duration = np.array(points).T
+    return force, duration
+
+
+def compare(
+    policy: Sequence[EpisodeResult],
+    baseline: Sequence[Any],
+    sweep: Mapping[float, Sequence[Any]] | None = None,
+    *,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """A controller's records against the baseline's, episode by episode.
+
+    Args:
+      policy: The controller's results.
+      baseline: The baseline's results or ``BaselineRecord``s (same episodes).
+      sweep: Overgrip -> records of the constant-force sweep on the same
+        episodes, for the Pareto margin (None: no margin).
+      seed: Seed of the bootstrap.
+
+    Returns:
+      The ``evaluation.json`` fields (see the module docstring).
+    """
+    by_id = {r.episode_id: r for r in baseline}
+    missing = [r.episode_id for r in policy if r.episode_id not in by_id]
+    if missing:
+        raise ValueError(f"no baseline for episodes {missing[:5]} ({len(missing)} in all)")
+    if len(policy) < 2:
+        raise ValueError("compare needs at least two episodes")
+    p = np.array([r.stable_duration_s for r in policy])
+    b = np.array([by_id[r.episode_id].stable_duration_s for r in policy])
+    change = p - b
+
+    def pct(pi: np.ndarray, bi: np.ndarray, axis: int = -1) -> np.ndarray:
+        return 100.0 * (pi.mean(axis=axis) - bi.mean(axis=axis)) / bi.mean(axis=axis)
+
+    ci = stats.bootstrap(
+        (p, b),
+        pct,
+        paired=True,
+        vectorized=True,
+        n_resamples=_BOOTSTRAP_RESAMPLES,
+        confidence_level=0.95,
+        method="percentile",
+        rng=np.random.default_rng(seed),
+    ).confidence_interval
+    if np.ptp(change) > 0 and np.ptp(b) > 0:
+        pearson = stats.pearsonr(change, b)
+        r, r_p = float(pearson.statistic), float(pearson.pvalue)
+    else:
+        r, r_p = float("nan"), float("nan")
+    policy_force = float(np.mean([x.mean_grip_force_N for x in policy]))
+    out: dict[str, Any] = {
+        "n_episodes": len(policy),
+        "baseline_mean_s": float(b.mean()),
+        "policy_mean_s": float(p.mean()),
+        "mean_change_s": float(change.mean()),
+        "mean_change_pct": float(pct(p, b)),
+        "ci95_pct": [float(ci.low), float(ci.high)],
+        "fraction_improved": float(np.mean(change > 0)),
+        "fraction_worse": float(np.mean(change < 0)),
+        "pearson_r": r,
+        "pearson_p": r_p,
+        "baseline_mean_grip_force_N": float(
+            np.mean([by_id[x.episode_id].mean_grip_force_N for x in policy])
+        ),
+        "policy_mean_grip_force_N": policy_force,
+        "policy_fraction_held_to_end": float(np.mean([x.held_to_end for x in policy])),
+        "physics_diverged": int(sum(getattr(x, "physics_diverged", False) for x in policy)),
+    }
+    if sweep:
+        force, duration = pareto_curve(sweep)
+        at_force = float(np.interp(policy_force, force, duration))
+        out["pareto_curve"] = {"force_N": force.tolist(), "duration_s": duration.tolist()}
+        out["pareto_duration_at_policy_force_s"] = at_force
+        out["pareto_margin_pct"] = 100.0 * (float(p.mean()) / at_force - 1.0)
+        # Outside the sweep's force range np.interp holds the end value.
+        out["pareto_extrapolated"] = bool(policy_force < force[0] or policy_force > force[-1])
+        # The best the sweep does with at most the policy's force.
+        cheaper = duration[force <= policy_force]
+        out["pareto_best_at_or_below_force_s"] = float(cheaper.max()) if len(cheaper) else None
+    return out
+
+
+def write_json(data: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
+    """Writes JSON atomically (temporary file, then rename)."""
+    path = os.fspath(path)
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=2, sort_keys=True)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+# -- Evaluating a run against the baseline (grab-suite evaluate) ------------------
+
+# Overgrips of the constant-force sweep that draws the Pareto curve: the
+# transfer's 20% margin (1.2, thesis Sec. 4.2) up to 2.5x that force.
+SWEEP_OVERGRIPS = (1.2, 1.5, 1.8, 2.4, 3.0)
+
+
+def _records_by_overgrip(records: Sequence[Any]) -> dict[float, list[Any]]:
+    sweep: dict[float, list[Any]] = {}
+    for r in records:
+        sweep.setdefault(float(r.overgrip), []).append(r)
+    return sweep
+
+
+def evaluate_controllers(
+    controllers: Mapping[str, tuple[ActorFactory, Mapping[str, Any]]],
+    *,
+    domain: str = "all",
+    splits: Sequence[str] = ("test",),
+    source: str | os.PathLike[str] | None = None,
+    max_episodes: int | None = None,
+    workers: int = 1,
+    progress: bool = True,
+    overgrips: Sequence[float] = SWEEP_OVERGRIPS,
+) -> dict[str, Any]:
+    """Runs controllers and the constant-force sweep on the same episodes of each split.
+
+    Args:
+      controllers: name -> (actor factory, ``run_actor`` keyword arguments:
+        ``task``, ``wrap``, ``action_mode``, ``task_kwargs``).
+      domain: The suite domain.
+      splits: Splits to evaluate (the first is the headline one).
+      source, max_episodes, workers, progress: As for ``run_actor``.
+      overgrips: The sweep; its first value is the baseline.
+
+    Returns:
+      ``{split: {"baseline": [...], "sweep": {o: [...]}, "results": {name: [...]},
+      "comparison": {name: compare(...)}}}``.
+    """
+    from grab_suite import suite
+    from grab_suite.analysis.baseline import run_baseline
+
+    out: dict[str, Any] = {}
+    for split in splits:
+        episodes = load_episodes(source, split=split)
+        objects = set(suite.OBJECT_DOMAINS) if domain == "all" else {domain}
+        episodes = sorted(
+            (e for e in episodes if is_usable(e) and e.object_name in objects),
+            key=lambda e: e.id,
+        )[:max_episodes]
+        sweep = _records_by_overgrip(
+            run_baseline(episodes, overgrips=overgrips, workers=workers, progress=progress)
+        )
+        baseline = sweep[float(overgrips[0])]
+        block: dict[str, Any] = {"baseline": baseline, "sweep": sweep, "results": {}}
+        block["comparison"] = {}
+        for name, (factory, kwargs) in controllers.items():
+            results = run_actor(
+                factory,
+                domain=domain,
+                split=split,
+                source=episodes,
+                workers=workers,
+                progress=progress,
+                **kwargs,
+            )
+            block["results"][name] = results
+            block["comparison"][name] = compare(results, baseline, sweep)
+        out[split] = block
+    return out
+
+
+def _fmt(value: Any, digits: int = 3) -> str:
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def write_evaluation_report(
+    evaluation: Mapping[str, Any],
+    out: str | os.PathLike[str],
+    *,
+    headline: str,
+    run: str | os.PathLike[str] | None = None,
+    title: str = "Evaluation against the constant-force baseline",
+) -> str:
+    """Writes ``evaluation.json``, ``report.md`` and the figures; returns the folder.
+
+    ``headline`` names the controller whose test-split comparison is the top
+    level of ``evaluation.json``; ``run`` (a training run directory) adds the
+    loss curves of its ``metrics.csv`` (Fig. 4.5).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = os.fspath(out)
+    os.makedirs(out, exist_ok=True)
+    splits = list(evaluation)
+    main_split = "test" if "test" in evaluation else splits[0]
+    main = evaluation[main_split]["comparison"][headline]
+    data: dict[str, Any] = {"split": main_split, "controller": headline, **main}
+    data["splits"] = {
+        split: {
+            "comparison": block["comparison"],
+            "sweep": {
+                str(o): {
+                    "mean_stable_duration_s": float(np.mean([r.stable_duration_s for r in recs])),
+                    "mean_grip_force_N": float(np.mean([r.mean_grip_force_N for r in recs])),
+                }
+                for o, recs in block["sweep"].items()
+            },
+            "episodes": {
+                name: [dataclasses.asdict(r) for r in results]
+                for name, results in block["results"].items()
+            },
+        }
+        for split, block in evaluation.items()
+    }
+    write_json(data, os.path.join(out, "evaluation.json"))
+
+    figures = []
+    # Figs. 4.6-4.8: stable-duration histograms, controller against baseline, per split.
+    names = list(evaluation[main_split]["results"])
+    fig, axes = plt.subplots(
+        len(splits), len(names), figsize=(5 * len(names), 3.4 * len(splits)), squeeze=False
+    )
+    for i, split in enumerate(splits):
+        block = evaluation[split]
+        base = np.array([r.stable_duration_s for r in block["baseline"]])
+        for j, name in enumerate(names):
+            ax = axes[i, j]
+            pol = np.array([r.stable_duration_s for r in block["results"][name]])
+            bins = np.linspace(0, max(base.max(), pol.max(), 1e-3), 20)
+            ax.hist(base, bins=bins, alpha=0.5, label=f"baseline (mean {base.mean():.2f} s)")
+            ax.hist(pol, bins=bins, alpha=0.5, label=f"{name} (mean {pol.mean():.2f} s)")
+            ax.set(xlabel="stable duration (s)", ylabel="episodes", title=f"{name}, {split}")
+            ax.legend(fontsize=8)
+    figures.append(_save_figure(fig, out, "fig4_6_durations.png"))
+
+    # Change against baseline duration (the thesis's r = -0.69).
+    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 3.6), squeeze=False)
+    block = evaluation[main_split]
+    by_id = {r.episode_id: r for r in block["baseline"]}
+    for j, name in enumerate(names):
+        res = block["results"][name]
+        b = np.array([by_id[r.episode_id].stable_duration_s for r in res])
+        d = np.array([r.stable_duration_s for r in res]) - b
+        c = block["comparison"][name]
+        axes[0, j].scatter(b, d, s=12)
+        axes[0, j].axhline(0, color="k", lw=0.5)
+        axes[0, j].set(
+            xlabel="baseline stable duration (s)",
+            ylabel="change (s)",
+            title=f"{name}: r = {c['pearson_r']:.2f} (p = {c['pearson_p']:.2g})",
+        )
+    figures.append(_save_figure(fig, out, "change_vs_baseline.png"))
+
+    # The constant-force Pareto curve with every controller on it.
+    fig, ax = plt.subplots(figsize=(6, 4))
+    force, duration = pareto_curve(block["sweep"])
+    ax.plot(force, duration, "o-", color="k", label="constant force (overgrip sweep)")
+    for o, recs in block["sweep"].items():
+        point = (
+            np.mean([r.mean_grip_force_N for r in recs]),
+            np.mean([r.stable_duration_s for r in recs]),
+        )
+        ax.annotate(f"{o:g}", point, fontsize=8)
+    for name in names:
+        c = block["comparison"][name]
+        ax.plot(c["policy_mean_grip_force_N"], c["policy_mean_s"], "*", ms=12, label=name)
+    ax.set(xlabel="mean grip force (N)", ylabel="mean stable duration (s)", title=main_split)
+    ax.legend(fontsize=8)
+    figures.append(_save_figure(fig, out, "pareto.png"))
+
+    if run is not None and os.path.exists(os.path.join(run, "metrics.csv")):
+        figures.append(plot_training_curves(run, out))
+
+    lines = [f"# {title}", ""]
+    if run is not None:
+        lines += [f"Run: `{run}`", ""]
+    for split in splits:
+        block = evaluation[split]
+        n = len(block["baseline"])
+        lines += [f"## {split} split ({n} episodes)", ""]
+        lines += [
+            "| controller | mean stable duration (s) | change (%) | 95% CI (%) | improved "
+            "| Pearson r (p) | mean grip force (N) | Pareto margin (%) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for o, recs in block["sweep"].items():
+            lines.append(
+                f"| constant force, overgrip {o:g} "
+                f"| {np.mean([r.stable_duration_s for r in recs]):.3f} | | | | "
+                f"| {np.mean([r.mean_grip_force_N for r in recs]):.2f} | |"
+            )
+        for name, c in block["comparison"].items():
+            lines.append(
+                f"| **{name}** | {c['policy_mean_s']:.3f} | {c['mean_change_pct']:+.1f} "
+                f"| [{c['ci95_pct'][0]:+.1f}, {c['ci95_pct'][1]:+.1f}] "
+                f"| {100 * c['fraction_improved']:.0f}% "
+                f"| {_fmt(c['pearson_r'], 2)} ({_fmt(c['pearson_p'], 3)}) "
+                f"| {c['policy_mean_grip_force_N']:.2f} | {c.get('pareto_margin_pct', 0.0):+.1f} |"
+            )
+        lines.append("")
+    lines += ["Figures: " + ", ".join(f"`{os.path.basename(f)}`" for f in figures), ""]
+    lines += [
+        "Change: the controller's mean stable duration over the baseline's (overgrip 1.2, the "
+        "transferred forces held), minus one; CI: paired bootstrap over episodes. Pareto "
+        "margin: the controller's mean duration over the constant-force sweep's duration at "
+        "the controller's mean grip force (linear interpolation), minus one.",
+        "",
+    ]
+    path = os.path.join(out, "report.md")
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        f.write("\n".join(lines))
+    os.replace(tmp, path)
+    return out
+
+
+def plot_training_curves(run: str | os.PathLike[str], out: str | os.PathLike[str]) -> str:
+    """Fig. 4.5 style: return, losses, KL and explained variance per batch of a run."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(os.path.join(run, "metrics.csv")) as f:
+        rows = list(csv.DictReader(f))
+    steps = np.array([float(r["env_steps"]) for r in rows])
+    fig, axes = plt.subplots(1, 5, figsize=(20, 3.4))
+    for ax, key, label in zip(
+        axes,
+        ("episode_return_mean", "actor_loss", "critic_loss", "approx_kl", "explained_variance"),
+        ("mean episode return", "actor loss", "critic loss", "approx KL", "explained variance"),
+    ):
+        ax.plot(steps, [float(r[key]) for r in rows])
+        ax.set(xlabel="environment steps", title=label)
+    return _save_figure(fig, out, "fig4_5_training.png")
+
+
+def _save_figure(fig, out: str, name: str) -> str:
+    import matplotlib.pyplot as plt
+
+    path = os.path.join(out, name)
+    tmp = os.path.join(out, f".tmp{os.getpid()}_{name}")
+    fig.tight_layout()
+    fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,269 @@
+"""Training and evaluation runs of PPO on the grasp tasks (``grab-suite train``/``evaluate``).
+
+A run directory holds what ``grab_suite.agents.ppo.train`` writes
+(``config.json``, ``metrics.csv``, ``tensorboard/``, ``checkpoints/``) plus
+``run.json``: the task it was trained on (domain, task, split, action space,
+slip horizon), so that evaluation rebuilds the same observations and actions.
+
+Action spaces:
+  grip   ``FingerGripAction``: 5 per-finger grip scales on a residual task
+         (u = 0 is the constant-force baseline); the ``improved`` and
+         ``quick`` configs' default.
+  joint  the task's own 20 joint forces: absolute for the ``thesis`` config
+         (as published), residual otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import dm_env
+
+from grab_suite._acme import acme
+from grab_suite.agents.ppo import (
+    LocalCollector,
+    PPOActor,
+    PPOConfig,
+    derive_seed,
+    get_config,
+    load_policy,
+)
+from grab_suite.agents.ppo.training import train as ppo_train
+from grab_suite.tasks import DEFAULT_SLIP_HORIZON
+from grab_suite.wrappers import FingerGripAction
+
+__all__ = [
+    "ACTION_SPACES",
+    "RunSpec",
+    "load_run_spec",
+    "make_env",
+    "policy_actor",
+    "train_run",
+]
+
+ACTION_SPACES = ("grip", "joint")
+_RUN_FILE = "run.json"
+_EVAL_STREAM = 7  # derive_seed stream of evaluation actors
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """What a run trains on.
+
+    Attributes:
+      domain, task: The named suite task (``suite.load``).
+      split: Episode split trained on (``train``: the test split is held out).
+      action_space: ``grip`` or ``joint`` (see the module docstring).
+      action_mode: The task's ``absolute`` or ``residual`` actions.
+      slip_horizon: Physics steps of the slip prediction.
+      config: PPO config name (``thesis``, ``improved``, ``quick``).
+    """
+
+    domain: str = "all"
+    task: str = "stabilize_exponential"
+    split: str = "train"
+    action_space: str = "grip"
+    action_mode: str = "residual"
+    slip_horizon: int = DEFAULT_SLIP_HORIZON
+    config: str = "improved"
+
+    def __post_init__(self) -> None:
+        if self.action_space not in ACTION_SPACES:
+            raise ValueError(
+                f"unknown action_space {self.action_space!r}; valid: {', '.join(ACTION_SPACES)}"
+            )
+        if self.action_space == "grip" and self.action_mode != "residual":
+            raise ValueError("the grip action space needs action_mode='residual'")
+
+    @classmethod
+    def for_config(cls, config: str, **overrides: Any) -> RunSpec:
+        """The default run of a config: ``thesis`` drives absolute joint forces."""
+        defaults: dict[str, Any] = {"config": config}
+        if config == "thesis":
+            defaults.update(action_space="joint", action_mode="absolute")
+        defaults.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**defaults)
+
+
+def make_env(spec: RunSpec, *, split: str | None = None, seed: int = 0, **task_kwargs: Any):
+    """The environment of a run (its split unless ``split`` is given)."""
+    from grab_suite import suite
+
+    env = suite.load(
+        spec.domain,
+        spec.task,
+        task_kwargs={
+            "random": seed,
+            "split": spec.split if split is None else split,
+            "action_mode": spec.action_mode,
+            "slip_horizon": spec.slip_horizon,
+            **task_kwargs,
+        },
+    )
+    return FingerGripAction(env) if spec.action_space == "grip" else env
+
+
+def wrapper_for(spec: RunSpec) -> Callable[[dm_env.Environment], dm_env.Environment] | None:
+    """What ``run_actor`` must wrap the task environment in for this run's actions."""
+    return FingerGripAction if spec.action_space == "grip" else None
+
+
+def load_run_spec(run: str | os.PathLike[str]) -> RunSpec:
+    path = Path(run) / _RUN_FILE
+    try:
+        return RunSpec(**json.loads(path.read_text()))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: not a grab_suite run (no {_RUN_FILE})") from None
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{path}: invalid run description ({error})") from None
+
+
+def train_run(
+    out: str | os.PathLike[str],
+    spec: RunSpec,
+    *,
+    num_batches: int | None = None,
+    workers: int = 1,
+    ray_address: str | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    seed: int | None = None,
+    **config_overrides: Any,
+) -> Path:
+    """Trains PPO on a run's task; returns the run directory.
+
+    Args:
+      out: The run directory.
+      spec: The task and config (written to ``run.json``).
+      num_batches: Total batches (default: the config's).
+      workers: Ray workers collecting rollouts (1: in this process).
+      ray_address: Join this Ray cluster instead of starting a local one.
+      resume: Continue the run in ``out`` exactly where its last checkpoint left it.
+      progress: Show a progress bar.
+      seed: The config's seed (default: the config's).
+      config_overrides: More ``PPOConfig`` fields.
+    """
+    out = Path(out)
+    if seed is not None:
+        config_overrides["seed"] = seed
+    config = get_config(spec.config, **config_overrides)
+    config_file = out / "config.json"
+    if resume and config_file.exists():
+        # The run's own config (with whatever it was started with), unless
+        # overrides are given again, which must then agree with it.
+        saved = PPOConfig.from_dict(json.loads(config_file.read_text()))
+        if not config_overrides:
+            config = saved
+    run_file = out / _RUN_FILE
+    if resume and run_file.exists():
+        previous = load_run_spec(out)
+        if previous != spec:
+            raise ValueError(f"{run_file}: the run was trained on {previous}, not {spec}")
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = run_file.with_name(f".{_RUN_FILE}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(dataclasses.asdict(spec), indent=2) + "\n")
+    os.replace(tmp, run_file)
+    factory = functools.partial(make_env, spec)
+    if workers <= 1 and ray_address is None:
+        collector = LocalCollector(factory, config)
+    else:
+        from grab_suite.agents.ppo.distributed import RayCollector
+
+        collector = RayCollector(factory, config, num_workers=workers, ray_address=ray_address)
+    try:
+        return ppo_train(
+            None,
+            config,
+            out,
+            num_batches=num_batches,
+            collector=collector,
+            resume=resume,
+            progress=progress,
+            torch_threads=1,
+        )
+    finally:
+        collector.close()
+
+
+def _make_policy_actor(
+    checkpoint: str, mode: str, spec: acme.specs.EnvironmentSpec
+) -> acme.core.Actor:
+    networks, config = load_policy(checkpoint)
+    return PPOActor(networks, mode=mode, seed=derive_seed(config.seed, _EVAL_STREAM))
+
+
+def policy_actor(checkpoint: str | os.PathLike[str], mode: str = "eval") -> Callable[..., Any]:
+    """A picklable actor factory (for ``run_actor``) of a checkpoint or run directory."""
+    return functools.partial(_make_policy_actor, os.fspath(checkpoint), mode)
+
+
+def splits_of(split: str) -> Sequence[str]:
+    """``both`` -> (train, test); anything else as it is."""
+    return ("train", "test") if split == "both" else (split,)
+
+
+PRETRAINED = "pretrained"  # package folder of the shipped policy (grab_suite/pretrained)
+
+
+def pretrained_run() -> Path:
+    """The run directory of the policy shipped in the package."""
+    from importlib import resources
+
+    path = Path(str(resources.files("grab_suite").joinpath(PRETRAINED)))
+    if not (path / _RUN_FILE).exists():
+        raise FileNotFoundError(f"{path}: no pretrained policy in this installation")
+    return path
+
+
+def evaluate_run(
+    run: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    *,
+    splits: Sequence[str] = ("test", "train"),
+    reflex: bool = True,
+    workers: int = 1,
+    max_episodes: int | None = None,
+    progress: bool = True,
+) -> Path:
+    """Evaluates a run's policy (and the slip reflex) against the baseline; writes the report.
+
+    The policy acts with its mean action on the run's task; the reflex on
+    ``stabilize_exponential`` (its slip inputs) with residual joint forces.
+    Every controller sees the same episodes, and the constant-force sweep
+    (``SWEEP_OVERGRIPS``) runs on them too. Returns the report folder.
+    """
+    from grab_suite.agents.reflex import SlipReflex
+    from grab_suite.evaluation import evaluate_controllers, write_evaluation_report
+
+    spec = load_run_spec(run)
+    controllers: dict[str, tuple[Callable[..., Any], dict[str, Any]]] = {
+        "policy": (
+            policy_actor(run),
+            {
+                "task": spec.task,
+                "wrap": wrapper_for(spec),
+                "action_mode": spec.action_mode,
+                "task_kwargs": {"slip_horizon": spec.slip_horizon},
+            },
+        )
+    }
+    if reflex:
+        controllers["slip reflex"] = (SlipReflex, {"task": "stabilize_exponential"})
+    evaluation = evaluate_controllers(
+        controllers,
+        domain=spec.domain,
+        splits=splits,
+        max_episodes=max_episodes,
+        workers=workers,
+        progress=progress,
+    )
+    write_evaluation_report(
+        evaluation, out, headline="policy", run=run, title=f"Evaluation of {spec.config} run"
+    )
+    return Path(out)

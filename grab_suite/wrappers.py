@@ -1,0 +1,102 @@
+"""dm_env wrappers for learning on the grasp tasks.
+
+``FingerGripAction`` replaces the task's 20 joint forces with 5 grip scales,
+one per finger: the agent says how much harder (or softer) each finger should
+press than it does in the transferred grasp, and the wrapper turns that into
+joint forces:
+
+    tau_j = tau0_j * (1 + scale * u_f(j)),   u in [-1, 1]^5
+
+where tau0 are the episode's initial joint forces (the constant-force
+baseline, ``env.task.initial_joint_forces``) and f(j) is joint j's finger. It
+keeps the direction of each finger's contact force that transfer balanced
+(thesis Sec. 3.7) and changes only its size, as a human squeeze does (Sec.
+1.1), so the search space is the one a grip reflex lives in. u = 0 is the
+baseline exactly (the pass-through start of Sec. 5.2). The wrapped task must
+use ``action_mode='residual'``; the wrapper sends the offset tau - tau0.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import dm_env
+import numpy as np
+from dm_env import specs
+
+from grab_suite.entities import FINGERS
+
+__all__ = ["DEFAULT_GRIP_SCALE", "FingerGripAction"]
+
+# u = +-1 doubles or releases a finger's grip: wide enough for the 10-40%
+# human safety margin plus a reflex raise (thesis Sec. 1.1).
+DEFAULT_GRIP_SCALE = 1.0
+_JOINTS_PER_FINGER = 4  # CapsuleHand JOINT_NAMES: 4 per finger, thumb first
+
+
+class FingerGripAction(dm_env.Environment):
+    """Per-finger grip scales in [-1, 1] instead of 20 residual joint forces."""
+
+    def __init__(self, environment: dm_env.Environment, scale: float = DEFAULT_GRIP_SCALE) -> None:
+        task = getattr(environment, "task", None)
+        if task is None or getattr(task, "action_mode", None) != "residual":
+            raise ValueError(
+                "FingerGripAction wraps a grab_suite task environment with action_mode='residual'"
+            )
+        if not scale > 0:
+            raise ValueError(f"scale must be positive, got {scale!r}")
+        self._env = environment
+        self._scale = float(scale)
+        self._spec = specs.BoundedArray(
+            shape=(len(FINGERS),),
+            dtype=np.float64,
+            minimum=-np.ones(len(FINGERS)),
+            maximum=np.ones(len(FINGERS)),
+            name="\t".join(f"{finger}_grip" for finger in FINGERS),
+        )
+
+    @property
+    def environment(self) -> dm_env.Environment:
+        """The wrapped environment."""
+        return self._env
+
+    def __getattr__(self, name: str) -> Any:
+        # task, physics, random_state, control_timestep, ... of the wrapped env.
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self._env, name)
+
+    def joint_offsets(self, action: np.ndarray) -> np.ndarray:
+        """The residual joint forces (N*m) of grip scales ``action``."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != self._spec.shape:
+            raise ValueError(f"grip action must have shape {self._spec.shape}, got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"grip action has non-finite values: {action}")
+        u = np.repeat(np.clip(action, -1.0, 1.0), _JOINTS_PER_FINGER)
+        return self._scale * u * self._env.task.initial_joint_forces
+
+    def reseed(self, seed: int) -> None:
+        """Reseeds the wrapped environment's episode draws (takes effect at the next reset)."""
+        self._env.random_state.seed(seed)
+
+    def reset(self) -> dm_env.TimeStep:
+        return self._env.reset()
+
+    def step(self, action: np.ndarray) -> dm_env.TimeStep:
+        return self._env.step(self.joint_offsets(action))
+
+    def action_spec(self) -> specs.BoundedArray:
+        return self._spec
+
+    def observation_spec(self):
+        return self._env.observation_spec()
+
+    def reward_spec(self):
+        return self._env.reward_spec()
+
+    def discount_spec(self):
+        return self._env.discount_spec()
+
+    def close(self) -> None:
+        self._env.close()
