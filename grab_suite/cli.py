@@ -87,7 +87,12 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     from grab_suite.experiment import run_experiment
 
     path = run_experiment(
-        args.out, overgrips=args.overgrip, max_episodes=args.max_episodes, workers=args.workers
+        args.out,
+        overgrips=args.overgrip,
+        max_episodes=args.max_episodes,
+        workers=args.workers,
+        train_batches=args.train_batches,
+        train_batch_size=args.train_batch_size,
     )
     print(f"report: {path}/report.md")
     return 0
@@ -390,6 +395,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--max-episodes", type=int, default=None, help="for a quick run")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument(
+        "--train-batches", type=int, default=4, help="batches of the short PPO run (0: none)"
+    )
+    p.add_argument("--train-batch-size", type=int, default=2048, help="steps per batch")
     p.set_defaults(fn=_cmd_experiment)
 
     # Defaults of None are grab_suite.rendering's (imported when the command runs).

@@ -1,12 +1,18 @@
 """The main job on the embedded data (``grab-suite experiment``, ``make run``).
 
-As far as the suite goes today it runs the slip characterisation (thesis
-Figs. 3.4-3.6, 3.11) and the baseline stability study (Sec. 4.2) on the
-embedded synthetic episodes: every usable transferred
-episode replayed along its wrist trajectory with its initial joint forces
-held, at the thesis's 20% overgrip and at harder squeezes (the constant-force
-Pareto curve). Later stages add the slip characterisation, training and
-evaluation. It ends with one report folder whose path it returns.
+On the embedded synthetic episodes it runs, in order:
+
+1. the slip characterisation (thesis Figs. 3.4-3.6, 3.11);
+2. the baseline stability study (Sec. 4.2): every usable transferred episode
+   replayed along its wrist trajectory with its initial joint forces held, at
+   the thesis's 20% overgrip and at harder squeezes (the constant-force
+   Pareto curve);
+3. a short training run of the ``improved`` PPO config with slip inputs;
+4. the evaluation of that run, of the slip reflex and (when the package
+   ships one) of the pretrained policy against the baseline on the held-out
+   test split.
+
+It ends with one report folder whose path it returns.
 """
 
 from __future__ import annotations
@@ -22,6 +28,10 @@ __all__ = ["DEFAULT_OVERGRIPS", "run_experiment", "write_json_atomic"]
 # The thesis's 20% (Sec. 4.2) and two harder constant squeezes for the
 # Pareto curve.
 DEFAULT_OVERGRIPS = (1.2, 1.8, 2.4)
+# The short training run: a few minutes of this machine (2 cores) with slip
+# inputs; the shipped policy (grab_suite/pretrained) is the long run.
+DEFAULT_TRAIN_BATCHES = 4
+SHORT_RUN = {"batch_size": 2048, "num_envs": 8, "num_minibatches": 16, "checkpoint_every": 2}
 
 
 def write_json_atomic(path: str | os.PathLike[str], data: Any) -> None:
@@ -52,10 +62,24 @@ def run_experiment(
     max_episodes: int | None = None,
     workers: int = 1,
     progress: bool = True,
+    train_batches: int = DEFAULT_TRAIN_BATCHES,
+    train_batch_size: int = SHORT_RUN["batch_size"],
 ) -> str:
-    """Runs the main job and returns the path of its report folder."""
+    """Runs the main job and returns the path of its report folder.
+
+    Args:
+      out_dir: The report folder.
+      overgrips: The baseline study's constant-force sweep.
+      max_episodes: Episodes per study and split (None: all), for quick runs.
+      workers: Processes for the studies and evaluations (and Ray rollout
+        workers for training when above 1).
+      progress: Show progress bars.
+      train_batches: Batches of the short training run (0: skip training).
+      train_batch_size: Environment steps per batch of that run.
+    """
     from grab_suite.analysis.baseline import run_baseline, write_baseline_report
     from grab_suite.analysis.slip_characterization import characterize
+    from grab_suite.runs import RunSpec, evaluate_run, pretrained_run, train_run
 
     out_dir = os.fspath(out_dir)
     slip = characterize(os.path.join(out_dir, "slip"), progress=progress)
@@ -63,15 +87,68 @@ def run_experiment(
         overgrips=overgrips, max_episodes=max_episodes, workers=workers, progress=progress
     )
     write_baseline_report(records, os.path.join(out_dir, "baseline"))
+    evaluations: list[tuple[str, str]] = []
+    if train_batches > 0:
+        run = os.path.join(out_dir, "train_improved")
+        train_run(
+            run,
+            RunSpec.for_config("improved"),
+            num_batches=train_batches,
+            workers=workers,
+            resume=True,
+            progress=progress,
+            **{**SHORT_RUN, "batch_size": train_batch_size},
+        )
+        evaluate_run(
+            run,
+            os.path.join(out_dir, "evaluation_short_run"),
+            splits=("test",),
+            workers=workers,
+            max_episodes=max_episodes,
+            progress=progress,
+        )
+        evaluations.append(("short improved run", "evaluation_short_run"))
+    try:
+        pretrained = pretrained_run()
+    except FileNotFoundError:
+        pretrained = None
+    if pretrained is not None:
+        evaluate_run(
+            pretrained,
+            os.path.join(out_dir, "evaluation_pretrained"),
+            splits=("test",),
+            workers=workers,
+            max_episodes=max_episodes,
+            progress=progress,
+        )
+        evaluations.append(("pretrained policy", "evaluation_pretrained"))
     lines = [
         "# grab_suite experiment report",
         "",
-        "Stages run: the slip characterisation (thesis Figs. 3.4-3.6, 3.11) and the baseline",
-        "stability study (constant joint forces, Sec. 4.2) on the embedded **synthetic**",
-        "episodes (no GRAB data). Training and evaluation join this report as they land.",
+        "Stages run on the embedded **synthetic** episodes (no GRAB data): the slip",
+        "characterisation (thesis Figs. 3.4-3.6, 3.11), the baseline stability study",
+        "(constant joint forces, Sec. 4.2), a short `improved` PPO run with slip inputs, and",
+        "the evaluations against the baseline on the held-out test split.",
         "",
         "- [baseline report](baseline/report.md)",
         "- slip characterisation: `slip/slip_characterization.json` and figures in `slip/`",
+    ]
+    lines += [f"- [{name}]({folder}/report.md)" for name, folder in evaluations]
+    lines += [""]
+    for name, folder in evaluations:
+        with open(os.path.join(out_dir, folder, "evaluation.json")) as f:
+            data = json.load(f)
+        lines += [f"## {name} (test split, {data['n_episodes']} episodes)", ""]
+        lines += ["| controller | mean stable duration (s) | change (%) | Pareto margin (%) |"]
+        lines += ["|---|---|---|---|", f"| baseline | {data['baseline_mean_s']:.3f} | | |"]
+        for controller, c in data["splits"]["test"]["comparison"].items():
+            lines.append(
+                f"| {controller} | {c['policy_mean_s']:.3f} | {c['mean_change_pct']:+.1f} "
+                f"| {c['pareto_margin_pct']:+.1f} |"
+            )
+        lines += [""]
+    lines += [
+        "## Slip characterisation",
         "",
         "| solref time constant | analytic m*g/mu (N) | detected threshold (N) |",
         "|---|---|---|",

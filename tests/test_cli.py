@@ -4,6 +4,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from grab_suite import cli
 
 
@@ -29,6 +31,7 @@ def test_unknown_tag_is_a_clear_error(capsys):
     assert "unknown tag 'nope'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_experiment_writes_report(tmp_path, capsys):
     out = tmp_path / "report"
     args = [
@@ -41,9 +44,17 @@ def test_experiment_writes_report(tmp_path, capsys):
         "1.2",
         "--workers",
         "1",
+        "--train-batches",
+        "1",
+        "--train-batch-size",
+        "128",
     ]
     assert cli.main(args) == 0
     assert str(out) in capsys.readouterr().out
+    evaluation = json.loads((out / "evaluation_short_run" / "evaluation.json").read_text())
+    assert evaluation["n_episodes"] == 2
+    assert {"policy", "slip reflex"} <= set(evaluation["splits"]["test"]["comparison"])
+    assert (out / "train_improved" / "checkpoints" / "latest.pt").exists()
     results = json.loads((out / "baseline" / "baseline.json").read_text())
     assert results["summary"]["n_episodes"] == 2
     assert all(0.0 <= r["relative_duration"] <= 1.0 for r in results["records"])
