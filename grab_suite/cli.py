@@ -437,7 +437,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--ray-address", default=None, help="join this Ray cluster")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument(
-        "--action-space", default=None, choices=("grip", "joint"), help="default by config"
+        "--action-space",
+        default=None,
+        choices=("grip", "reflex_grip", "joint"),
+        help="default by config",
     )
     p.add_argument("--slip-horizon", type=int, default=None, help="physics steps (100)")
     p.add_argument(

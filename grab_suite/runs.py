@@ -6,11 +6,13 @@ A run directory holds what ``grab_suite.agents.ppo.train`` writes
 slip horizon), so that evaluation rebuilds the same observations and actions.
 
 Action spaces:
-  grip   ``FingerGripAction``: 5 per-finger grip scales on a residual task
-         (u = 0 is the constant-force baseline); the ``improved`` and
-         ``quick`` configs' default.
-  joint  the task's own 20 joint forces: absolute for the ``thesis`` config
-         (as published), residual otherwise.
+  grip         ``FingerGripAction``: 5 per-finger grip scales on a residual
+               task (u = 0 is the constant-force baseline); the ``improved``
+               and ``quick`` configs' default.
+  reflex_grip  ``ReflexGripAction``: the same grip scales added to the slip
+               reflex's (u = 0 is the reflex; residual policy learning).
+  joint        the task's own 20 joint forces: absolute for the ``thesis``
+               config (as published), residual otherwise.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from grab_suite.agents.ppo import (
 )
 from grab_suite.agents.ppo.training import train as ppo_train
 from grab_suite.tasks import DEFAULT_SLIP_HORIZON
-from grab_suite.wrappers import FingerGripAction
+from grab_suite.wrappers import FingerGripAction, ReflexGripAction
 
 __all__ = [
     "ACTION_SPACES",
@@ -47,7 +49,7 @@ __all__ = [
     "train_run",
 ]
 
-ACTION_SPACES = ("grip", "joint")
+ACTION_SPACES = ("grip", "reflex_grip", "joint")
 _RUN_FILE = "run.json"
 _EVAL_STREAM = 7  # derive_seed stream of evaluation actors
 
@@ -78,8 +80,8 @@ class RunSpec:
             raise ValueError(
                 f"unknown action_space {self.action_space!r}; valid: {', '.join(ACTION_SPACES)}"
             )
-        if self.action_space == "grip" and self.action_mode != "residual":
-            raise ValueError("the grip action space needs action_mode='residual'")
+        if self.action_space != "joint" and self.action_mode != "residual":
+            raise ValueError(f"the {self.action_space} action space needs action_mode='residual'")
 
     @classmethod
     def for_config(cls, config: str, **overrides: Any) -> RunSpec:
@@ -106,12 +108,13 @@ def make_env(spec: RunSpec, *, split: str | None = None, seed: int = 0, **task_k
             **task_kwargs,
         },
     )
-    return FingerGripAction(env) if spec.action_space == "grip" else env
+    wrap = wrapper_for(spec)
+    return env if wrap is None else wrap(env)
 
 
 def wrapper_for(spec: RunSpec) -> Callable[[dm_env.Environment], dm_env.Environment] | None:
     """What ``run_actor`` must wrap the task environment in for this run's actions."""
-    return FingerGripAction if spec.action_space == "grip" else None
+    return {"grip": FingerGripAction, "reflex_grip": ReflexGripAction}.get(spec.action_space)
 
 
 def load_run_spec(run: str | os.PathLike[str]) -> RunSpec:

@@ -24,9 +24,10 @@ import dm_env
 import numpy as np
 from dm_env import specs
 
+from grab_suite.agents.reflex import ReflexConfig, reflex_multiplier
 from grab_suite.entities import FINGERS
 
-__all__ = ["DEFAULT_GRIP_SCALE", "FingerGripAction"]
+__all__ = ["DEFAULT_GRIP_SCALE", "FingerGripAction", "ReflexGripAction"]
 
 # u = +-1 doubles or releases a finger's grip: wide enough for the 10-40%
 # human safety margin plus a reflex raise (thesis Sec. 1.1).
@@ -100,3 +101,63 @@ class FingerGripAction(dm_env.Environment):
 
     def close(self) -> None:
         self._env.close()
+
+
+class ReflexGripAction(FingerGripAction):
+    """Grip scales added to the slip reflex's: residual policy learning on a reflex.
+
+    Each step the slip reflex (``grab_suite.agents.reflex``) updates its
+    per-finger multipliers m from the observation's ``slip_prediction`` and
+    the agent's grip scales u are added on top:
+
+        tau_j = tau0_j * (m_f(j) + scale * u_f(j))
+
+    so u = 0 is the reflex exactly (the residual-policy-learning start of
+    Silver et al. 2018, "Residual Policy Learning", with the reflex as the
+    base controller). The reflex's multipliers join the observation as
+    ``reflex_multiplier`` (5,), so the policy knows the state of the squeeze
+    it corrects. The task needs the slip prediction among its observations.
+    """
+
+    def __init__(
+        self,
+        environment: dm_env.Environment,
+        scale: float = DEFAULT_GRIP_SCALE,
+        reflex: ReflexConfig | None = None,
+    ) -> None:
+        super().__init__(environment, scale)
+        if "slip_prediction" not in environment.observation_spec():
+            raise ValueError("ReflexGripAction needs a task with the slip_prediction observable")
+        self._reflex = ReflexConfig() if reflex is None else reflex
+        self._multiplier = np.ones(len(FINGERS))
+        self._last: dict[str, np.ndarray] | None = None
+
+    def _observe(self, timestep: dm_env.TimeStep) -> dm_env.TimeStep:
+        self._last = timestep.observation
+        observation = dict(timestep.observation)
+        observation["reflex_multiplier"] = self._multiplier.copy()
+        return timestep._replace(observation=observation)
+
+    def reset(self) -> dm_env.TimeStep:
+        self._multiplier = np.ones(len(FINGERS))
+        return self._observe(self._env.reset())
+
+    def joint_offsets(self, action: np.ndarray) -> np.ndarray:
+        u = super().joint_offsets(action)  # scale * u * tau0, validated
+        if self._last is not None:
+            self._multiplier = reflex_multiplier(
+                self._reflex, self._multiplier, self._last["slip_prediction"]
+            )
+        reflex = np.repeat(self._multiplier - 1.0, _JOINTS_PER_FINGER)
+        return u + reflex * self._env.task.initial_joint_forces
+
+    def step(self, action: np.ndarray) -> dm_env.TimeStep:
+        timestep = self._env.step(self.joint_offsets(action))
+        if timestep.first():  # the step started a new episode
+            self._multiplier = np.ones(len(FINGERS))
+        return self._observe(timestep)
+
+    def observation_spec(self):
+        spec = dict(self._env.observation_spec())
+        spec["reflex_multiplier"] = specs.Array((len(FINGERS),), np.float64, "reflex_multiplier")
+        return spec

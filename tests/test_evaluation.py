@@ -186,3 +186,31 @@ def test_evaluate_needs_a_run(tmp_path):
     assert cli.main(["evaluate", "--run", str(tmp_path)]) == 2  # not a run: no run.json
     with pytest.raises(FileNotFoundError, match="not a grab_suite run"):
         load_run_spec(tmp_path)
+
+
+def test_reflex_grip_zero_action_is_the_reflex():
+    from grab_suite.agents.reflex import ReflexConfig, reflex_multiplier
+    from grab_suite.wrappers import ReflexGripAction
+
+    env = ReflexGripAction(
+        suite.load(
+            "sphere_medium",
+            "stabilize_exponential",
+            task_kwargs={"random": 0, "action_mode": "residual"},
+        )
+    )
+    assert env.observation_spec()["reflex_multiplier"].shape == (5,)
+    timestep = env.reset()
+    f0 = env.task.initial_joint_forces
+    m = np.ones(5)
+    limits = env.task.hand.force_limits
+    for _ in range(15):
+        m = reflex_multiplier(ReflexConfig(), m, timestep.observation["slip_prediction"])
+        timestep = env.step(np.zeros(5))
+        np.testing.assert_array_equal(timestep.observation["reflex_multiplier"], m)
+        ctrl = env.physics.bind(env.task.hand.actuators).ctrl
+        np.testing.assert_allclose(ctrl, np.clip(f0 * np.repeat(m, 4), -limits, limits))
+        if timestep.last():
+            break
+    with pytest.raises(ValueError, match="slip_prediction"):
+        ReflexGripAction(_residual_env())

@@ -33,7 +33,7 @@ import numpy as np
 from grab_suite._acme import acme
 from grab_suite.entities import FINGERS
 
-__all__ = ["ReflexConfig", "SlipReflex"]
+__all__ = ["ReflexConfig", "SlipReflex", "reflex_multiplier"]
 
 _SEGMENTS_PER_FINGER = 3  # CONTACT_SEGMENTS: proximal, middle, distal per finger
 _JOINTS_PER_FINGER = 4  # JOINT_NAMES: 4 per finger, thumb first
@@ -70,6 +70,23 @@ def _key(observation: dict[str, np.ndarray], suffix: str) -> np.ndarray:
     )
 
 
+def reflex_multiplier(
+    config: ReflexConfig, previous: np.ndarray, slip_prediction: np.ndarray
+) -> np.ndarray:
+    """One step of the reflex: the new per-finger multipliers (thumb first).
+
+    Args:
+      config: The reflex parameters.
+      previous: (5,) multipliers of the last step (ones at the start).
+      slip_prediction: (15,) normalised times to predicted slip per segment.
+    """
+    tau = np.asarray(slip_prediction, dtype=np.float64).reshape(len(FINGERS), _SEGMENTS_PER_FINGER)
+    imminence = 1.0 - np.clip(tau.min(axis=1), 0.0, 1.0)
+    raise_ = np.maximum(config.gain * imminence, (previous - 1.0) * config.decay)
+    raise_ = np.maximum(raise_, config.share * raise_.max())
+    return 1.0 + raise_
+
+
 class SlipReflex(acme.core.Actor):
     """Residual joint forces that raise the grip of fingers predicted to slip."""
 
@@ -103,12 +120,9 @@ class SlipReflex(acme.core.Actor):
     def select_action(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         if self._initial is None:
             return np.zeros(self._spec.shape)
-        c = self._config
-        tau = _key(observation, "slip_prediction").reshape(len(FINGERS), _SEGMENTS_PER_FINGER)
-        imminence = 1.0 - np.clip(tau.min(axis=1), 0.0, 1.0)
-        raise_ = np.maximum(c.gain * imminence, (self._multiplier - 1.0) * c.decay)
-        raise_ = np.maximum(raise_, c.share * raise_.max())
-        self._multiplier = 1.0 + raise_
+        self._multiplier = reflex_multiplier(
+            self._config, self._multiplier, _key(observation, "slip_prediction")
+        )
         scale = np.repeat(self._multiplier, _JOINTS_PER_FINGER)
         action = (scale - 1.0) * self._initial
         return np.clip(action, self._spec.minimum, self._spec.maximum)
