@@ -21,7 +21,7 @@ import dataclasses
 import functools
 import json
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,9 +43,12 @@ from grab_suite.wrappers import FingerGripAction, ReflexGripAction
 __all__ = [
     "ACTION_SPACES",
     "RunSpec",
+    "evaluate_run",
+    "export_policy",
     "load_run_spec",
     "make_env",
     "policy_actor",
+    "pretrained_run",
     "train_run",
 ]
 
@@ -270,3 +273,43 @@ def evaluate_run(
         evaluation, out, headline="policy", run=run, title=f"Evaluation of {spec.config} run"
     )
     return Path(out)
+
+
+def export_policy(
+    run: str | os.PathLike[str],
+    dest: str | os.PathLike[str],
+    *,
+    checkpoint: str | os.PathLike[str] | None = None,
+    evaluation: Mapping[str, Any] | None = None,
+) -> Path:
+    """Copies a run's policy (networks only, no optimiser state) to ``dest``.
+
+    ``dest`` becomes a run directory that ``evaluate_run``/``load_policy``
+    read: ``run.json``, ``config.json``, ``checkpoints/latest.pt`` and the
+    training curves (``metrics.csv``). ``evaluation`` (e.g. the headline
+    figures it was shipped with) is written to ``shipped_evaluation.json``.
+    """
+    import shutil
+
+    import torch
+
+    run, dest = Path(run), Path(dest)
+    source = Path(checkpoint) if checkpoint is not None else run / "checkpoints" / "latest.pt"
+    state = torch.load(source, weights_only=True, map_location="cpu")
+    slim = {
+        "format": state["format"],
+        "config": state["config"],
+        "spec": state["spec"],
+        "learner": {"networks": state["learner"]["networks"]},
+        "exported_from": f"{run.name}/{source.name}",
+    }
+    (dest / "checkpoints").mkdir(parents=True, exist_ok=True)
+    tmp = dest / "checkpoints" / f".latest.pt.tmp{os.getpid()}"
+    torch.save(slim, tmp)
+    os.replace(tmp, dest / "checkpoints" / "latest.pt")
+    for name in (_RUN_FILE, "config.json", "metrics.csv"):
+        if (run / name).exists():
+            shutil.copyfile(run / name, dest / name)
+    if evaluation is not None:
+        (dest / "shipped_evaluation.json").write_text(json.dumps(evaluation, indent=2) + "\n")
+    return dest
