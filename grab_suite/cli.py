@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Sequence
 
@@ -212,7 +213,16 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from grab_suite import rendering, suite
 
     rendering.check_video_path(args.out)  # before the episode is run
-    env = suite.load(args.domain, args.task, task_kwargs={"random": args.seed, "split": args.split})
+    task_kwargs = {"random": args.seed, "split": args.split}
+    policy = args.policy
+    if os.path.isdir(policy):  # a training run: its policy's mean action
+        from grab_suite.runs import load_run_spec, render_policy
+
+        spec = load_run_spec(policy)
+        task_kwargs.update(action_mode=spec.action_mode, slip_horizon=spec.slip_horizon)
+    env = suite.load(args.domain, args.task, task_kwargs=task_kwargs)
+    if os.path.isdir(policy):
+        policy = render_policy(args.policy, env)
     ids = [e.id for e in env.task.episodes]
     if args.episode is not None and args.episode not in ids:
         raise ValueError(
@@ -223,7 +233,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     camera = rendering.DEFAULT_CAMERA if args.camera is None else args.camera
     frames = rendering.render_episode(
         env,
-        policy=args.policy,
+        policy=policy,
         camera=camera,
         width=rendering.DEFAULT_WIDTH if args.width is None else args.width,
         height=rendering.DEFAULT_HEIGHT if args.height is None else args.height,
@@ -412,7 +422,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--episode", default=None, help="episode id (default: one at random)")
     p.add_argument("--split", default="all", choices=("all", "train", "test"))
     p.add_argument("--seed", type=int, default=0, help="draws the episode without --episode")
-    p.add_argument("--policy", default="baseline", help="baseline: the constant initial forces")
+    p.add_argument(
+        "--policy",
+        default="baseline",
+        help="baseline (the constant initial forces) or a training run directory",
+    )
     p.add_argument("--camera", default=None, help="front, close (default) or overview")
     p.add_argument("--out", required=True, help="video file: .mp4, .mkv, .mov or .gif")
     p.add_argument("--width", type=int, default=None, help="pixels (default 480)")

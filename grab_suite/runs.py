@@ -313,3 +313,34 @@ def export_policy(
     if evaluation is not None:
         (dest / "shipped_evaluation.json").write_text(json.dumps(evaluation, indent=2) + "\n")
     return dest
+
+
+def render_policy(run: str | os.PathLike[str], env: dm_env.Environment) -> Callable[..., Any]:
+    """A ``render_episode`` policy (timestep -> task action) of a run's mean action.
+
+    ``env`` is the bare task environment, loaded with the run's action mode;
+    the run's action wrapper turns the policy's actions into task actions
+    (and, for ``reflex_grip``, keeps the reflex's state from step to step).
+    """
+    spec = load_run_spec(run)
+    if env.task.action_mode != spec.action_mode:
+        raise ValueError(
+            f"the environment's action_mode {env.task.action_mode!r} is not the run's "
+            f"{spec.action_mode!r}"
+        )
+    wrap = wrapper_for(spec)
+    wrapper = wrap(env) if wrap is not None else None
+    networks, config = load_policy(run)
+    actor = PPOActor(networks, mode="eval", seed=derive_seed(config.seed, _EVAL_STREAM))
+    state = {"first": True}
+
+    def policy(timestep: dm_env.TimeStep):
+        if isinstance(wrapper, ReflexGripAction):
+            if timestep.first() or state["first"]:
+                wrapper._multiplier[:] = 1.0
+            timestep = wrapper._observe(timestep)
+        state["first"] = False
+        action = actor.select_action(timestep.observation)
+        return action if wrapper is None else wrapper.joint_offsets(action)
+
+    return policy

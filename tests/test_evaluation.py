@@ -179,6 +179,12 @@ def test_train_resume_and_evaluate_from_the_command_line(tmp_path, capsys):
     for name in ("report.md", "fig4_5_training.png", "fig4_6_durations.png", "pareto.png"):
         assert (out / name).stat().st_size > 0, name
     assert "report:" in capsys.readouterr().out
+    video = tmp_path / "policy.mp4"
+    code = cli.main(
+        ["render", "--domain", "all", "--task", "stabilize_exponential_noslip", "--split", "test"]
+        + ["--policy", str(tmp_path / "full"), "--out", str(video), "--max-steps", "5"]
+    )
+    assert code == 0 and video.stat().st_size > 0
 
 
 def test_evaluate_needs_a_run(tmp_path):
