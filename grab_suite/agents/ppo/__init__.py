@@ -20,6 +20,13 @@ from grab_suite.agents.ppo.acting import (
 )
 from grab_suite.agents.ppo.builder import PPOBuilder
 from grab_suite.agents.ppo.config import CONFIGS, PPOConfig, get_config
+from grab_suite.agents.ppo.distributed import (
+    CollectionError,
+    RayCollector,
+    collection_throughput,
+    make_collector,
+    split_slots,
+)
 from grab_suite.agents.ppo.learning import (
     METRICS,
     PPOLearner,
@@ -44,6 +51,7 @@ __all__ = [
     "PHYSICS_ERRORS",
     "TIME_COLUMNS",
     "Batch",
+    "CollectionError",
     "Collector",
     "LocalCollector",
     "ObservationNormalizer",
@@ -53,17 +61,21 @@ __all__ = [
     "PPOLearner",
     "PPONetworks",
     "PolicyStep",
+    "RayCollector",
     "batch_seeds",
     "collect_batch",
+    "collection_throughput",
     "compute_gae",
     "derive_seed",
     "explained_variance",
     "get_config",
     "load_policy",
+    "make_collector",
     "make_networks",
     "ppo_loss",
     "reseed",
     "spec_from_dict",
     "spec_to_dict",
+    "split_slots",
     "train",
 ]

@@ -1,0 +1,733 @@
+"""Collection on Ray workers: `RayCollector`, `make_collector` and a throughput benchmark.
+
+`RayCollector` holds the ``config.num_envs`` environment slots of a `LocalCollector`,
+split into contiguous blocks over ``num_workers`` Ray actors that each build their
+environments with the (picklable) ``env_factory``. Per batch the driver puts the policy
+variables into the object store once, every worker steps its slots following the recipe
+of `acting.collect_batch` (slot ``i`` is reseeded from ``batch_seeds(config.seed,
+batch_index, config.num_envs)[i]`` and draws its sampling noise from its own generator
+seeded from the same seed), and the driver concatenates the workers' results along the
+environment axis, in slot order, into one `Batch`.
+
+Bit-identity with `LocalCollector`. The local collector evaluates the networks on the
+``[num_envs, D]`` stack of one step's observations, and a float32 matmul over a smaller
+stack can round differently (by ~1e-7 here). With ``exact=True`` (the default) each
+worker therefore evaluates the policy on a ``[num_envs, D]`` stack that holds its own
+slots' observations in their rows and zeros elsewhere, and keeps its rows: for a given
+stack shape and row position the CPU kernels compute a row the same way whatever the
+other rows hold, so every action, log-probability and value is computed exactly as
+locally. The values that need several workers' slots in
+one stack (V(s_T) at the batch's cut over all slots, and V(last observation) over every
+episode end of the batch in (step, slot) order) are computed by the driver on the same
+stacks as `collect_batch` builds. The result: for the same variables, batch index and
+seed, every tensor of the `Batch` (observations, actions, log_probs, values, rewards,
+discounts, episode_ends, next_values, episode_returns, episode_lengths) and
+``num_physics_errors`` equal the local collector's bit for bit, and every slot runs the
+same episodes (the same resets, hence the same episode ids), provided the environments'
+resets and steps are themselves deterministic given the reseed (true for dm_control and
+the grab_suite tasks; see tests/test_distributed.py) and the workers run the same torch
+build on the same kind of CPU as the local collector would (a cluster of other CPUs can
+pick other float32 kernels and round differently). The padding costs
+``num_envs / slots_per_worker`` times the (small) policy compute per step; with
+``exact=False`` a worker evaluates only its own ``[slots, D]`` stack, and actions then
+equal the local ones up to float32 round-off, which the simulation can amplify over an
+episode.
+
+Worker death (`ray.exceptions.RayActorError`, which includes ActorDiedError, and
+WorkerCrashedError) during a batch is survived: the worker is replaced by a new actor for
+the same slots that collects them again for that batch, which, batches being functions of
+``(config.seed, batch_index)`` and the variables alone, gives the same result. At most
+``max_restarts`` replacements per batch, then `CollectionError`.
+
+Ray is an optional dependency (``pip install grab_suite[ray]``); it is imported when a
+`RayCollector` is made.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import itertools
+import logging
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
+
+import dm_env
+import numpy as np
+import torch
+
+from grab_suite._acme import acme
+from grab_suite.agents.ppo.acting import (
+    _ENV_STREAM,
+    _NOISE_STREAM,
+    PHYSICS_ERRORS,
+    POLICY_VARIABLES,
+    Batch,
+    Collector,
+    LocalCollector,
+    PPOActor,
+    batch_seeds,
+    derive_seed,
+    reseed,
+)
+from grab_suite.agents.ppo.config import PPOConfig
+from grab_suite.agents.ppo.learning import PPOLearner
+from grab_suite.agents.ppo.networks import PPONetworks, make_networks
+
+if TYPE_CHECKING:
+    import ray
+
+__all__ = [
+    "CollectionError",
+    "RayCollector",
+    "collection_throughput",
+    "make_collector",
+    "split_slots",
+]
+
+_log = logging.getLogger(__name__)
+
+# Replacements of dead workers allowed per batch (RayCollector's default).
+DEFAULT_MAX_RESTARTS = 3
+# How long RayCollector waits for its workers to build their environments.
+DEFAULT_START_TIMEOUT_S = 600.0
+
+
+class CollectionError(RuntimeError):
+    """A batch could not be collected: workers kept dying (or never started)."""
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError as error:  # pragma: no cover - depends on the installation
+        raise ImportError(
+            "RayCollector needs Ray: pip install 'grab_suite[ray]' (or pip install ray)"
+        ) from error
+    return ray
+
+
+def _worker_errors() -> tuple[type[BaseException], ...]:
+    """The exceptions from `ray.get` that mean the worker process is gone."""
+    exceptions = _import_ray().exceptions
+    return (exceptions.RayActorError, exceptions.WorkerCrashedError)
+
+
+def split_slots(num_envs: int, num_workers: int) -> tuple[range, ...]:
+    """Contiguous blocks of slot indices, one per worker, sizes differing by at most 1.
+
+    Raises:
+      ValueError: ``num_workers`` is not in ``[1, num_envs]``.
+    """
+    if not 1 <= num_workers <= num_envs:
+        raise ValueError(f"num_workers must be in [1, num_envs={num_envs}], got {num_workers}")
+    bounds = [w * num_envs // num_workers for w in range(num_workers + 1)]
+    return tuple(range(a, b) for a, b in itertools.pairwise(bounds))
+
+
+@dataclasses.dataclass(frozen=True)
+class _SlotBatch:
+    """What one worker collected for its slots ``[start, stop)``; the driver merges these.
+
+    Per-step tensors are ``[T, slots, ...]`` as in `Batch`. Unlike a `Batch`, it carries
+    the raw material of the values that need all slots' observations in one stack (see the
+    module docstring): the observations ``s_T`` at the batch's cut and the last
+    observation of every episode that ended by itself.
+    """
+
+    start: int
+    observations: torch.Tensor  # [T, k, D]
+    actions: torch.Tensor  # [T, k, A]
+    log_probs: torch.Tensor  # [T, k]
+    values: torch.Tensor  # [T, k]
+    rewards: torch.Tensor  # [T, k]
+    discounts: torch.Tensor  # [T, k]
+    episode_ends: torch.Tensor  # [T, k] bool
+    final_observations: torch.Tensor  # [k, D], s_T
+    # (t, global slot, last observation) of episodes that ended at step t (no error).
+    last_observations: tuple[tuple[int, int, torch.Tensor], ...]
+    # (t, global slot, undiscounted return, length) of every episode that ended.
+    episodes: tuple[tuple[int, int, float, int], ...]
+    num_physics_errors: int
+    elapsed_s: float
+
+
+def _collect_slots(
+    envs: Sequence[dm_env.Environment],
+    actor: PPOActor,
+    steps_per_env: int,
+    seeds: Sequence[int],
+    slots: range,
+    num_envs: int,
+    *,
+    exact: bool,
+    recoverable_errors: tuple[type[BaseException], ...],
+) -> _SlotBatch:
+    """`acting.collect_batch` for slots ``slots`` of a ``num_envs``-slot collector.
+
+    ``envs[j]`` and ``seeds[j]`` belong to slot ``slots[j]``. With ``exact`` the policy
+    sees a ``[num_envs, D]`` stack with these slots' rows filled (zeros elsewhere).
+    """
+    began = time.perf_counter()
+    networks = actor.networks
+    count, horizon = len(envs), steps_per_env
+    rows = slice(slots.start, slots.stop) if exact else slice(0, count)
+    stack_size = num_envs if exact else count
+    noise = []
+    timesteps = []
+    for env, seed in zip(envs, seeds):  # as in collect_batch: reseed, noise, reset
+        reseed(env, derive_seed(seed, _ENV_STREAM))
+        generator = torch.Generator().manual_seed(derive_seed(seed, _NOISE_STREAM))
+        noise.append(torch.randn(horizon, networks.action_size, generator=generator))
+        timesteps.append(env.reset())
+    b_noise = torch.zeros(horizon, stack_size, networks.action_size)
+    b_noise[:, rows] = torch.stack(noise, dim=1)
+    obs = torch.stack([networks.flatten(ts.observation) for ts in timesteps])
+    stack = torch.zeros(stack_size, networks.observation_size)
+
+    b_obs = torch.zeros(horizon, count, networks.observation_size)
+    b_actions = torch.zeros(horizon, count, networks.action_size)
+    b_log_probs = torch.zeros(horizon, count)
+    b_values = torch.zeros(horizon, count)
+    b_rewards = np.zeros((horizon, count), dtype=np.float32)
+    b_discounts = np.zeros((horizon, count), dtype=np.float32)
+    b_ends = np.zeros((horizon, count), dtype=bool)
+    last_observations: list[tuple[int, int, torch.Tensor]] = []
+    episodes: list[tuple[int, int, float, int]] = []
+    running_return = [0.0] * count
+    running_length = [0] * count
+    physics_errors = 0
+
+    for t in range(horizon):
+        stack[rows] = obs
+        step = actor.policy_step(stack, b_noise[t])
+        actions, log_probs, values = (x[rows] for x in step)
+        env_actions = networks.to_env_action(actions)
+        b_obs[t], b_actions[t], b_log_probs[t], b_values[t] = obs, actions, log_probs, values
+        next_rows: list[torch.Tensor] = []
+        for j, env in enumerate(envs):
+            slot = slots[j]
+            try:
+                timestep = env.step(env_actions[j])
+            except recoverable_errors as error:
+                physics_errors += 1
+                _log.warning("environment %d raised %r at step %d; resetting it", slot, error, t)
+                reward, discount, end = 0.0, 0.0, True
+            else:
+                reward, discount, end = float(timestep.reward), float(timestep.discount), False
+                if timestep.last():
+                    end = True
+                    last_observations.append((t, slot, networks.flatten(timestep.observation)))
+            running_return[j] += reward
+            running_length[j] += 1
+            if end:
+                episodes.append((t, slot, running_return[j], running_length[j]))
+                running_return[j], running_length[j] = 0.0, 0
+                timestep = env.reset()
+            b_rewards[t, j], b_discounts[t, j], b_ends[t, j] = reward, discount, end
+            next_rows.append(networks.flatten(timestep.observation))
+        obs = torch.stack(next_rows)
+
+    return _SlotBatch(
+        start=slots.start,
+        observations=b_obs,
+        actions=b_actions,
+        log_probs=b_log_probs,
+        values=b_values,
+        rewards=torch.from_numpy(b_rewards),
+        discounts=torch.from_numpy(b_discounts),
+        episode_ends=torch.from_numpy(b_ends),
+        final_observations=obs,
+        last_observations=tuple(last_observations),
+        episodes=tuple(episodes),
+        num_physics_errors=physics_errors,
+        elapsed_s=time.perf_counter() - began,
+    )
+
+
+def _merge(parts: Sequence[_SlotBatch], networks: PPONetworks) -> Batch:
+    """One `Batch` from the workers' parts (in slot order), as `collect_batch` builds it.
+
+    ``networks`` (holding the batch's policy variables) computes the next values that
+    need every slot: V(s_T) over the ``[num_envs, D]`` stack, and V(last observation) over
+    the stack of all episode ends in (step, slot) order.
+    """
+    parts = sorted(parts, key=lambda part: part.start)
+
+    def cat(name: str) -> torch.Tensor:
+        return torch.cat([getattr(part, name) for part in parts], dim=1)
+
+    b_values = cat("values")
+    b_episode_ends = cat("episode_ends")
+    horizon, num_envs = b_values.shape
+    final_observations = torch.cat([part.final_observations for part in parts])
+    last_observations = sorted(
+        (item for part in parts for item in part.last_observations), key=lambda x: x[:2]
+    )
+    episodes = sorted((item for part in parts for item in part.episodes), key=lambda x: x[:2])
+    with torch.no_grad():
+        b_next_values = torch.empty(horizon, num_envs)
+        b_next_values[:-1] = b_values[1:]  # inside an episode V(s_{t+1}) is the next step's V
+        b_next_values[-1] = networks.value(final_observations)  # V(s_T) at the batch's cut
+        b_next_values[b_episode_ends] = 0.0  # after a physics error (discount 0 anyway)
+        if last_observations:  # V(last observation) at episode ends: bootstrap on truncation
+            index = tuple(torch.tensor([item[:2] for item in last_observations]).T)
+            stacked = torch.stack([item[2] for item in last_observations])
+            b_next_values[index] = networks.value(stacked)
+    return Batch(
+        observations=cat("observations"),
+        actions=cat("actions"),
+        log_probs=cat("log_probs"),
+        values=b_values,
+        rewards=cat("rewards"),
+        discounts=cat("discounts"),
+        episode_ends=b_episode_ends,
+        next_values=b_next_values,
+        episode_returns=torch.tensor([item[2] for item in episodes], dtype=torch.float64),
+        episode_lengths=torch.tensor([item[3] for item in episodes], dtype=torch.int64),
+        num_physics_errors=sum(part.num_physics_errors for part in parts),
+    )
+
+
+class _Worker:
+    """A Ray actor's state: the environments of some slots and a sampling actor."""
+
+    def __init__(
+        self,
+        env_factory: Callable[[], dm_env.Environment],
+        config: PPOConfig,
+        slots: range,
+        recoverable_errors: tuple[type[BaseException], ...],
+        exact: bool,
+        torch_threads: int | None,
+    ) -> None:
+        if torch_threads is not None:
+            torch.set_num_threads(torch_threads)
+        self._config = config
+        self._slots = slots
+        self._recoverable_errors = recoverable_errors
+        self._exact = exact
+        self._envs = [env_factory() for _ in slots]
+        self._spec = acme.make_environment_spec(self._envs[0])
+        self._actor = PPOActor(make_networks(self._spec, config), mode="sample")
+
+    def environment_spec(self) -> acme.specs.EnvironmentSpec:
+        """The spec of this worker's first environment."""
+        return self._spec
+
+    def collect(self, variables: Mapping[str, np.ndarray], batch_index: int) -> _SlotBatch:
+        """This worker's slots of batch ``batch_index`` under ``variables``."""
+        # Copies: arrays from Ray's object store are read-only.
+        self._actor.networks.load_variables({k: np.array(v) for k, v in variables.items()})
+        seeds = batch_seeds(self._config.seed, batch_index, self._config.num_envs)
+        return _collect_slots(
+            self._envs,
+            self._actor,
+            self._config.steps_per_env,
+            [seeds[i] for i in self._slots],
+            self._slots,
+            self._config.num_envs,
+            exact=self._exact,
+            recoverable_errors=self._recoverable_errors,
+        )
+
+    def map_environments(self, function: Callable[[dm_env.Environment], Any]) -> list[Any]:
+        """``function(env)`` for this worker's environments, in slot order."""
+        return [function(env) for env in self._envs]
+
+    def close(self) -> None:
+        """Closes the environments."""
+        for env in self._envs:
+            env.close()
+
+
+def _init_ray(
+    ray_address: str | None, num_cpus: int, ray_init_kwargs: Mapping[str, Any] | None
+) -> bool:
+    """Connects to Ray unless already connected; True when this call started it."""
+    ray = _import_ray()
+    if ray.is_initialized():
+        return False
+    kwargs: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
+    if ray_address is None:
+        # Ray runs its workers at niceness 15 by default; collection is the workload, so
+        # it runs at the priority a LocalCollector would have (0).
+        kwargs.update(
+            num_cpus=num_cpus, include_dashboard=False, _system_config={"worker_niceness": 0}
+        )
+    else:
+        kwargs["address"] = ray_address
+    kwargs.update(ray_init_kwargs or {})
+    ray.init(**kwargs)
+    return True
+
+
+class RayCollector:
+    """`Collector` whose ``config.num_envs`` environments live on Ray worker actors.
+
+    See the module docstring for what it shares with `LocalCollector` (everything, bit
+    for bit, with ``exact=True``) and how it survives worker death.
+
+    Args:
+      env_factory: makes one environment; pickled to the workers (a module-level
+        function or a `functools.partial` of one, e.g. ``functools.partial(suite.load,
+        'all', 'stabilize_exponential', task_kwargs={...})``).
+      config: the run's config (``num_envs``, ``steps_per_env``, ``seed``, networks).
+      num_workers: Ray actors, 1 to ``config.num_envs``; slots are split into
+        contiguous blocks (`split_slots`).
+      ray_address: join this cluster (``ray.init(address=...)``); None starts a local
+        Ray instance with ``ceil(num_workers * worker_cpus)`` CPUs. Ignored when Ray is
+        already initialised in this process (that connection is used).
+      max_restarts: dead workers replaced per batch before `collect` raises
+        `CollectionError`.
+      recoverable_errors: exceptions from ``env.step`` that end an episode (see
+        `collect_batch`); must be picklable classes.
+      exact: evaluate the policy on the full ``[num_envs, D]`` stack in every worker
+        (bit-identical to `LocalCollector`); False evaluates each worker's own slots only.
+      worker_cpus: Ray CPUs reserved per worker.
+      torch_threads: torch intra-op threads in each worker (None leaves Ray's default).
+      start_timeout_s: how long to wait for the workers to start (Ray queues actors
+        that do not fit the free CPUs); None waits forever.
+      ray_init_kwargs: extra `ray.init` arguments, overriding the defaults
+        ``log_to_driver=False``, ``logging_level=WARNING`` and, for a local instance,
+        ``include_dashboard=False`` and ``_system_config={"worker_niceness": 0}`` (Ray
+        runs workers at niceness 15 otherwise, which on a busy machine starves them).
+
+    Raises:
+      ValueError: ``num_workers`` is not in ``[1, config.num_envs]``, or ``max_restarts``
+        is negative.
+      CollectionError: a worker failed to start (e.g. ``env_factory`` raised) or did not
+        start within ``start_timeout_s``.
+    """
+
+    def __init__(
+        self,
+        env_factory: Callable[[], dm_env.Environment],
+        config: PPOConfig,
+        *,
+        num_workers: int,
+        ray_address: str | None = None,
+        max_restarts: int = DEFAULT_MAX_RESTARTS,
+        recoverable_errors: tuple[type[BaseException], ...] = PHYSICS_ERRORS,
+        exact: bool = True,
+        worker_cpus: float = 1.0,
+        torch_threads: int | None = 1,
+        ray_init_kwargs: Mapping[str, Any] | None = None,
+        start_timeout_s: float | None = DEFAULT_START_TIMEOUT_S,
+    ) -> None:
+        slots = split_slots(config.num_envs, num_workers)
+        if max_restarts < 0:
+            raise ValueError(f"max_restarts must be >= 0, got {max_restarts}")
+        self._ray = _import_ray()
+        self._env_factory = env_factory
+        self._config = config
+        self._slots = slots
+        self._max_restarts = max_restarts
+        self._recoverable_errors = tuple(recoverable_errors)
+        self._exact = exact
+        self._worker_cpus = worker_cpus
+        self._torch_threads = torch_threads
+        self._restarts = 0
+        self._worker_times: tuple[float, ...] = ()
+        self._closed = False
+        self._owns_ray = _init_ray(
+            ray_address, max(1, math.ceil(num_workers * worker_cpus)), ray_init_kwargs
+        )
+        self._remote_worker = self._ray.remote(_Worker)
+        self._workers: list[ray.actor.ActorHandle] = []
+        try:
+            self._workers = [self._start_worker(w) for w in range(num_workers)]
+            specs = self._ray.get(
+                [worker.environment_spec.remote() for worker in self._workers],
+                timeout=start_timeout_s,
+            )
+        except self._ray.exceptions.GetTimeoutError as error:
+            free = self._ray.available_resources().get("CPU", 0.0)
+            self.close()
+            raise CollectionError(
+                f"{num_workers} Ray worker(s) of {worker_cpus} CPU(s) each did not start "
+                f"within {start_timeout_s} s: does the Ray instance have that many free CPUs "
+                f"({free} now)?"
+            ) from error
+        except _worker_errors() as error:
+            self.close()
+            raise CollectionError(f"a Ray worker failed to start: {error}") from error
+        except BaseException:
+            self.close()
+            raise
+        self._spec: acme.specs.EnvironmentSpec = specs[0]
+        self._networks = make_networks(self._spec, config)
+
+    def _start_worker(self, index: int) -> ray.actor.ActorHandle:
+        actor_class = self._remote_worker.options(
+            num_cpus=self._worker_cpus, max_restarts=0, scheduling_strategy="SPREAD"
+        )
+        return actor_class.remote(
+            self._env_factory,
+            self._config,
+            self._slots[index],
+            self._recoverable_errors,
+            self._exact,
+            self._torch_threads,
+        )
+
+    def _replace_worker(self, index: int) -> None:
+        with contextlib.suppress(Exception):  # already gone is fine
+            self._ray.kill(self._workers[index], no_restart=True)
+        self._workers[index] = self._start_worker(index)
+        self._restarts += 1
+
+    @property
+    def environment_spec(self) -> acme.specs.EnvironmentSpec:
+        return self._spec
+
+    @property
+    def num_workers(self) -> int:
+        return len(self._slots)
+
+    @property
+    def slots(self) -> tuple[range, ...]:
+        """The slot indices each worker holds."""
+        return self._slots
+
+    @property
+    def workers(self) -> tuple[ray.actor.ActorHandle, ...]:
+        """The current worker actors (replaced ones are gone)."""
+        return tuple(self._workers)
+
+    @property
+    def restarts(self) -> int:
+        """Workers replaced since this collector started."""
+        return self._restarts
+
+    @property
+    def worker_times_s(self) -> tuple[float, ...]:
+        """Each worker's collection time in the last batch (of its final attempt)."""
+        return self._worker_times
+
+    @property
+    def owns_ray(self) -> bool:
+        """Whether this collector started Ray (and `close` shuts it down)."""
+        return self._owns_ray
+
+    def collect(self, variables: Mapping[str, np.ndarray], batch_index: int) -> Batch:
+        """Batch ``batch_index`` under ``variables``; equal to `LocalCollector`'s.
+
+        Raises:
+          CollectionError: workers died more than ``max_restarts`` times in this batch.
+          RuntimeError: the collector is closed.
+        """
+        if self._closed:
+            raise RuntimeError("collect() on a closed RayCollector")
+        ray = self._ray
+        errors = _worker_errors()
+        self._networks.load_variables(variables)
+        variables_ref = ray.put(dict(variables))
+        pending = {
+            worker.collect.remote(variables_ref, batch_index): index
+            for index, worker in enumerate(self._workers)
+        }
+        parts: dict[int, _SlotBatch] = {}
+        restarts = 0
+        while pending:
+            (ready,), _ = ray.wait(list(pending), num_returns=1)
+            index = pending.pop(ready)
+            try:
+                parts[index] = ray.get(ready)
+            except errors as error:
+                slots = self._slots[index]
+                if restarts >= self._max_restarts:
+                    self._replace_worker(index)  # ready for the next batch
+                    raise CollectionError(
+                        f"Ray worker {index} (slots {slots.start}-{slots.stop - 1}) died "
+                        f"during batch {batch_index} after {restarts} restart(s) in this "
+                        f"batch (max_restarts={self._max_restarts}): {error}"
+                    ) from error
+                restarts += 1
+                _log.warning(
+                    "Ray worker %d (slots %d-%d) died during batch %d (%s); restarting it "
+                    "and collecting its slots again (restart %d of at most %d this batch)",
+                    index, slots.start, slots.stop - 1, batch_index, type(error).__name__,
+                    restarts, self._max_restarts,
+                )  # fmt: skip
+                self._replace_worker(index)
+                pending[self._workers[index].collect.remote(variables_ref, batch_index)] = index
+        ordered = [parts[index] for index in range(len(self._workers))]
+        self._worker_times = tuple(part.elapsed_s for part in ordered)
+        return _merge(ordered, self._networks)
+
+    def map_environments(self, function: Callable[[dm_env.Environment], Any]) -> list[Any]:
+        """``function(env)`` for every slot's environment, in slot order (on the workers).
+
+        ``function`` is pickled to the workers and its results back; e.g.
+        ``collector.map_environments(lambda env: env.task.episode.id)``.
+        """
+        per_worker = self._ray.get([w.map_environments.remote(function) for w in self._workers])
+        return [result for results in per_worker for result in results]
+
+    def close(self) -> None:
+        """Kills the workers; shuts Ray down if this collector started it. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        for worker in self._workers:
+            with contextlib.suppress(Exception):  # already gone is fine
+                self._ray.kill(worker, no_restart=True)
+        self._workers = []
+        if self._owns_ray and self._ray.is_initialized():
+            self._ray.shutdown()
+
+    def __enter__(self) -> RayCollector:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+def make_collector(
+    env_factory: Callable[[], dm_env.Environment],
+    config: PPOConfig,
+    workers: int,
+    ray_address: str | None = None,
+    *,
+    recoverable_errors: tuple[type[BaseException], ...] = PHYSICS_ERRORS,
+    **ray_kwargs: Any,
+) -> Collector:
+    """`LocalCollector` for ``workers <= 1`` without an address, else `RayCollector`.
+
+    With a ``ray_address`` and ``workers <= 1`` the collector runs one worker on the
+    cluster. ``ray_kwargs`` (``max_restarts``, ``exact``, ``worker_cpus``, ...) go to
+    `RayCollector` and are ignored by the local collector.
+    """
+    if workers <= 1 and ray_address is None:
+        return LocalCollector(env_factory, config, recoverable_errors=recoverable_errors)
+    return RayCollector(
+        env_factory,
+        config,
+        num_workers=max(1, workers),
+        ray_address=ray_address,
+        recoverable_errors=recoverable_errors,
+        **ray_kwargs,
+    )
+
+
+def _batches_equal(a: Batch, b: Batch) -> bool:
+    for field in dataclasses.fields(Batch):
+        x, y = getattr(a, field.name), getattr(b, field.name)
+        if isinstance(x, torch.Tensor):
+            if x.shape != y.shape or not torch.equal(x, y):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+def collection_throughput(
+    env_factory: Callable[[], dm_env.Environment],
+    config: PPOConfig,
+    workers_list: Sequence[int] = (1, 2),
+    batches: int = 2,
+    *,
+    ray_address: str | None = None,
+    worker_cpus: float = 1.0,
+    torch_threads: int | None = 1,
+) -> list[dict[str, Any]]:
+    """Environment steps per second of collection, locally and on Ray, side by side.
+
+    For the local collector and then a `RayCollector` with each of ``workers_list``
+    workers, runs ``batches`` iterations of a training loop (collect batch i with a fresh
+    learner's variables, then `PPOLearner.learn` on it), timing collection and learning
+    separately. Every collector starts from the same learner initialisation, so its
+    batches should equal the local ones (``identical_to_local``). Ray is started (with
+    ``ceil(max(workers_list) * worker_cpus)`` CPUs, and shut down at the end) unless it
+    is already initialised or ``ray_address`` names a cluster to join.
+
+    Args:
+      env_factory, config: as for `RayCollector`.
+      workers_list: the Ray worker counts to measure (each >= 1).
+      batches: batches per collector.
+      ray_address: a cluster to join instead of a local Ray instance.
+      worker_cpus: Ray CPUs reserved per worker.
+      torch_threads: torch intra-op threads of this process (restored afterwards) and
+        of the workers; None leaves them alone.
+
+    Returns:
+      One row per collector: ``collector`` ("local" or "ray"), ``workers`` (0 for
+      local), ``num_envs``, ``batch_size``, ``batches``, ``setup_s`` (making the
+      collector: environments, and Ray workers), ``collect_s`` (per batch, mean),
+      ``env_steps_per_s`` (collection only), ``learn_s`` (learner update per batch,
+      mean), ``worker_s_max`` (the slowest worker's collection time per batch, mean; NaN
+      for local) and ``identical_to_local``.
+
+    Raises:
+      ValueError: a worker count below 1.
+    """
+    if any(workers < 1 for workers in workers_list):
+        raise ValueError(f"workers_list must hold positive worker counts, got {workers_list}")
+    ray_started = False
+    if workers_list:
+        num_cpus = max(1, math.ceil(max(workers_list) * worker_cpus))
+        ray_started = _init_ray(ray_address, num_cpus, None)
+    threads = torch.get_num_threads()
+    if torch_threads is not None:
+        torch.set_num_threads(torch_threads)
+    rows: list[dict[str, Any]] = []
+    reference: list[Batch] = []
+    try:
+        for workers in (0, *workers_list):
+            began = time.perf_counter()
+            if workers == 0:
+                collector: LocalCollector | RayCollector = LocalCollector(env_factory, config)
+            else:
+                collector = RayCollector(
+                    env_factory,
+                    config,
+                    num_workers=workers,
+                    ray_address=ray_address,
+                    worker_cpus=worker_cpus,
+                    torch_threads=torch_threads,
+                )
+            setup = time.perf_counter() - began
+            learner = PPOLearner(make_networks(collector.environment_spec, config), config)
+            collect_times, learn_times, worker_times = [], [], []
+            identical = True
+            try:
+                for index in range(batches):
+                    (variables,) = learner.get_variables([POLICY_VARIABLES])
+                    began = time.perf_counter()
+                    batch = collector.collect(variables, index)
+                    collect_times.append(time.perf_counter() - began)
+                    if isinstance(collector, RayCollector):
+                        worker_times.append(max(collector.worker_times_s))
+                    began = time.perf_counter()
+                    learner.learn(batch)
+                    learn_times.append(time.perf_counter() - began)
+                    if workers == 0:
+                        reference.append(batch)
+                    else:
+                        identical = identical and _batches_equal(batch, reference[index])
+            finally:
+                collector.close()
+            rows.append(
+                {
+                    "collector": "local" if workers == 0 else "ray",
+                    "workers": workers,
+                    "num_envs": config.num_envs,
+                    "batch_size": config.batch_size,
+                    "batches": batches,
+                    "setup_s": setup,
+                    "collect_s": float(np.mean(collect_times)),
+                    "env_steps_per_s": config.batch_size * batches / sum(collect_times),
+                    "learn_s": float(np.mean(learn_times)),
+                    "worker_s_max": float(np.mean(worker_times)) if worker_times else math.nan,
+                    "identical_to_local": identical,
+                }
+            )
+            _log.info("collection throughput: %s", rows[-1])
+    finally:
+        torch.set_num_threads(threads)
+        if ray_started:
+            _import_ray().shutdown()
+    return rows
