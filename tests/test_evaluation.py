@@ -220,3 +220,17 @@ def test_reflex_grip_zero_action_is_the_reflex():
             break
     with pytest.raises(ValueError, match="slip_prediction"):
         ReflexGripAction(_residual_env())
+
+
+@pytest.mark.slow
+def test_pretrained_policy_reproduces_its_shipped_headline(tmp_path):
+    from grab_suite.runs import evaluate_run, pretrained_run
+
+    run = pretrained_run()
+    shipped = json.loads((run / "shipped_evaluation.json").read_text())
+    evaluate_run(run, tmp_path, splits=("test",), reflex=False, workers=2, progress=False)
+    data = json.loads((tmp_path / "evaluation.json").read_text())
+    for key in ("n_episodes", "baseline_mean_s", "policy_mean_s", "mean_change_pct"):
+        assert data[key] == pytest.approx(shipped[key], rel=1e-9), key
+    # The headline of docs/results.md: at least 25% over the baseline.
+    assert data["mean_change_pct"] >= 25.0

@@ -23,8 +23,11 @@ import json, sys
 from importlib import resources
 import grab_suite, grab_suite.tasks, grab_suite.agents.ppo
 text = resources.files("grab_suite.mjcf_assets").joinpath("default_skeleton.json").read_text()
+from grab_suite.runs import pretrained_run
+pretrained = pretrained_run()
+assert (pretrained / "checkpoints" / "latest.pt").stat().st_size > 0
 print(json.dumps({"grab_suite": grab_suite.__file__, "tasks": grab_suite.tasks.__file__,
-                  "skeleton": json.loads(text)["name"]}))
+                  "skeleton": json.loads(text)["name"], "pretrained": str(pretrained)}))
 """
 
 
@@ -97,6 +100,7 @@ def test_wheel_installs_into_a_throwaway_venv(tmp_path):
     assert Path(result["tasks"]).is_relative_to(venv)
     assert result["tasks"].endswith(os.path.join("grab_suite", "tasks", "__init__.py"))
     assert result["skeleton"] == "default_adult_right"
+    assert Path(result["pretrained"]).is_relative_to(venv)
     # The embedded episodes travel in the wheel, exactly the tracked ones.
     import zipfile
 
