@@ -29,7 +29,7 @@ from grab_suite.tasks.stand_in_grasp import StandInGrasp, close_fingers, stand_i
 from grab_suite import physics_defaults
 from grab_suite.data import Episode
 from grab_suite.data.synthetic import synthesize_for_prop
-from grab_suite.entities import CapsuleHand, GraspArena, HandSkeleton, Prop
+from grab_suite.entities import CapsuleHand, GraspArena, HandSkeleton, MocapWrist, Prop
 from grab_suite.observables.presets import ObservationSettings
 
 __all__ = [
@@ -119,8 +119,14 @@ def make_task(
                 f"skeletons in this episode set"
             )
     hands = {s: CapsuleHand(k, params=physics_params) for s, k in skeletons.items()}
+    arena = GraspArena(params=physics_params)
+    # The wrist target is welded to the first episode's hand; the task re-welds
+    # it whenever an episode brings another subject's hand.
+    wrist = MocapWrist(
+        arena.mjcf_model, hands[episodes[0].subject].root_body, solref=physics_params.weld_solref
+    )
     return GraspStability(
-        GraspArena(params=physics_params),
+        arena,
         hands,
         props,
         episodes,
@@ -131,4 +137,5 @@ def make_task(
         physics_params=physics_params,
         observation_settings=observation_settings,
         slip_horizon=slip_horizon,
+        wrist=wrist,
     )

@@ -224,6 +224,7 @@ class GraspStability(composer.Task):
         observation_settings: str | obs_presets.ObservationSettings = "full",
         slip_horizon: int = DEFAULT_SLIP_HORIZON,
         slip_detector: SlipDetectorConfig = SlipDetectorConfig(),
+        wrist: MocapWrist | None = None,
     ) -> None:
         """Wires the entities into a task.
 
@@ -243,6 +244,9 @@ class GraspStability(composer.Task):
             ``proprio_only``) or ``ObservationSettings`` (thesis Table 3.3).
           slip_horizon: Physics steps the slip prediction looks ahead.
           slip_detector: Window and threshold of the zero-crossing detector.
+          wrist: The mocap wrist target in ``arena`` (``MocapWrist``); welded to
+            each episode's hand. None: one is made with
+            ``physics_params.weld_solref``.
         """
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; valid: {', '.join(REWARDS)}")
@@ -285,14 +289,19 @@ class GraspStability(composer.Task):
         self._lost_at: float | None = None
         self._time = 0.0
 
+        if wrist is not None and wrist.body.root is not arena.mjcf_model:
+            raise ValueError("the wrist's mocap body must be in the task's arena")
         self._episode = episodes[0]
         self._hand = self._hands[self._episode.subject]
         self._prop = self._props[self._episode.object_name]
         arena.add_free_entity(self._hand)
         arena.add_free_entity(self._prop)
-        self._wrist = MocapWrist(
-            arena.mjcf_model, self._hand.root_body, solref=physics_params.weld_solref
-        )
+        if wrist is None:
+            wrist = MocapWrist(
+                arena.mjcf_model, self._hand.root_body, solref=physics_params.weld_solref
+            )
+        wrist.weld_to(self._hand.root_body)
+        self._wrist = wrist
         # Per contact segment: the strongest contact with the object (found,
         # force in the contact frame, position in the world) and the signed
         # segment-object distance for the slip detector. Their geom2 follows

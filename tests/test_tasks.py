@@ -220,3 +220,21 @@ for _domain, _task in USABLE_TASKS:
     _case = _conformance_case(_domain, _task)
     globals()[_case.__name__] = _case
 del _domain, _task, _case
+
+
+def test_task_receives_its_wrist_and_refuses_a_foreign_one():
+    from grab_suite.tasks import GraspStability
+
+    from grab_suite.entities import CapsuleHand, GraspArena, MocapWrist, make_prop
+
+    episode = next(e for e in load_episodes(objects=["sphere_small"]) if is_usable(e))
+    hands = {episode.subject: CapsuleHand(episode.skeleton)}
+    props = {"sphere_small": make_prop("sphere_small")}
+    arena, elsewhere = GraspArena(), GraspArena()
+    hand_root = hands[episode.subject].root_body
+    foreign = MocapWrist(elsewhere.mjcf_model, hand_root, solref=(0.005, 1.0))
+    with pytest.raises(ValueError, match="must be in the task's arena"):
+        GraspStability(arena, hands, props, [episode], wrist=foreign)
+    wrist = MocapWrist(arena.mjcf_model, hand_root, solref=(0.005, 1.0))
+    task = GraspStability(arena, hands, props, [episode], wrist=wrist)
+    assert task.wrist is wrist
