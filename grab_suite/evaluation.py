@@ -22,7 +22,6 @@ Actors are built in each worker by a picklable ``make_actor(spec)``.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -43,7 +42,6 @@ __all__ = [
     "compare",
     "pareto_curve",
     "run_actor",
-    "write_json",
 ]
 
 ActorFactory = Callable[[acme.specs.EnvironmentSpec], acme.core.Actor]
@@ -323,16 +321,6 @@ def compare(
     return out
 
 
-def write_json(data: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
-    """Writes JSON atomically (temporary file, then rename)."""
-    path = os.fspath(path)
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=2, sort_keys=True)
-        f.write("\n")
-    os.replace(tmp, path)
-
-
 # -- Evaluating a run against the baseline (grab-suite evaluate) ------------------
 
 # Overgrips of the constant-force sweep that draws the Pareto curve: the
@@ -453,7 +441,9 @@ def write_evaluation_report(
         }
         for split, block in evaluation.items()
     }
-    write_json(data, os.path.join(out, "evaluation.json"))
+    from grab_suite.experiment import write_json_atomic
+
+    write_json_atomic(os.path.join(out, "evaluation.json"), data)
 
     figures = []
     # Figs. 4.6-4.8: stable-duration histograms, controller against baseline, per split.

@@ -87,7 +87,7 @@ def run_experiment(
         overgrips=overgrips, max_episodes=max_episodes, workers=workers, progress=progress
     )
     write_baseline_report(records, os.path.join(out_dir, "baseline"))
-    evaluations: list[tuple[str, str]] = []
+    evaluations: list[tuple[str, str, str | os.PathLike[str]]] = []  # name, folder, run
     if train_batches > 0:
         run = os.path.join(out_dir, "train_improved")
         train_run(
@@ -99,29 +99,20 @@ def run_experiment(
             progress=progress,
             **{**SHORT_RUN, "batch_size": train_batch_size},
         )
+        evaluations.append(("short improved run", "evaluation_short_run", run))
+    try:
+        evaluations.append(("pretrained policy", "evaluation_pretrained", pretrained_run()))
+    except FileNotFoundError:
+        pass  # an installation without the shipped policy
+    for _, folder, run in evaluations:
         evaluate_run(
             run,
-            os.path.join(out_dir, "evaluation_short_run"),
+            os.path.join(out_dir, folder),
             splits=("test",),
             workers=workers,
             max_episodes=max_episodes,
             progress=progress,
         )
-        evaluations.append(("short improved run", "evaluation_short_run"))
-    try:
-        pretrained = pretrained_run()
-    except FileNotFoundError:
-        pretrained = None
-    if pretrained is not None:
-        evaluate_run(
-            pretrained,
-            os.path.join(out_dir, "evaluation_pretrained"),
-            splits=("test",),
-            workers=workers,
-            max_episodes=max_episodes,
-            progress=progress,
-        )
-        evaluations.append(("pretrained policy", "evaluation_pretrained"))
     lines = [
         "# grab_suite experiment report",
         "",
@@ -133,9 +124,9 @@ def run_experiment(
         "- [baseline report](baseline/report.md)",
         "- slip characterisation: `slip/slip_characterization.json` and figures in `slip/`",
     ]
-    lines += [f"- [{name}]({folder}/report.md)" for name, folder in evaluations]
+    lines += [f"- [{name}]({folder}/report.md)" for name, folder, _ in evaluations]
     lines += [""]
-    for name, folder in evaluations:
+    for name, folder, _ in evaluations:
         with open(os.path.join(out_dir, folder, "evaluation.json")) as f:
             data = json.load(f)
         lines += [f"## {name} (test split, {data['n_episodes']} episodes)", ""]

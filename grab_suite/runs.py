@@ -37,6 +37,7 @@ from grab_suite.agents.ppo import (
     load_policy,
 )
 from grab_suite.agents.ppo.training import train as ppo_train
+from grab_suite.experiment import write_json_atomic
 from grab_suite.tasks import DEFAULT_SLIP_HORIZON
 from grab_suite.wrappers import FingerGripAction, ReflexGripAction
 
@@ -171,10 +172,7 @@ def train_run(
         previous = load_run_spec(out)
         if previous != spec:
             raise ValueError(f"{run_file}: the run was trained on {previous}, not {spec}")
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = run_file.with_name(f".{_RUN_FILE}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(dataclasses.asdict(spec), indent=2) + "\n")
-    os.replace(tmp, run_file)
+    write_json_atomic(run_file, dataclasses.asdict(spec))
     factory = functools.partial(make_env, spec)
     if workers <= 1 and ray_address is None:
         collector = LocalCollector(factory, config)
@@ -311,7 +309,7 @@ def export_policy(
         if (run / name).exists():
             shutil.copyfile(run / name, dest / name)
     if evaluation is not None:
-        (dest / "shipped_evaluation.json").write_text(json.dumps(evaluation, indent=2) + "\n")
+        write_json_atomic(dest / "shipped_evaluation.json", evaluation)
     return dest
 
 

@@ -287,6 +287,28 @@ class PPOActor(acme.core.Actor):
         return batch
 
 
+def step_environment(
+    env: dm_env.Environment,
+    action: np.ndarray,
+    recoverable_errors: tuple[type[BaseException], ...],
+    *,
+    slot: int,
+    step: int,
+) -> tuple[dm_env.TimeStep | None, float, float, bool]:
+    """One environment step; a recoverable error ends the episode like a termination.
+
+    Returns ``(timestep, reward, discount, end)``: the timestep (None after an
+    error, which is logged), its reward and discount (0 and 0 after an error),
+    and whether the episode ended.
+    """
+    try:
+        timestep = env.step(action)
+    except recoverable_errors as error:
+        _log.warning("environment %d raised %r at step %d; resetting it", slot, error, step)
+        return None, 0.0, 0.0, True
+    return timestep, float(timestep.reward), float(timestep.discount), timestep.last()
+
+
 def collect_batch(
     envs: Sequence[dm_env.Environment],
     actor: PPOActor,
@@ -336,17 +358,13 @@ def collect_batch(
         b_obs[t], b_actions[t], b_log_probs[t], b_values[t] = obs, *step
         next_rows: list[torch.Tensor] = []
         for i, env in enumerate(envs):
-            try:
-                timestep = env.step(env_actions[i])
-            except recoverable_errors as error:
+            timestep, reward, discount, end = step_environment(
+                env, env_actions[i], recoverable_errors, slot=i, step=t
+            )
+            if timestep is None:
                 physics_errors += 1
-                _log.warning("environment %d raised %r at step %d; resetting it", i, error, t)
-                reward, discount, end = 0.0, 0.0, True
-            else:
-                reward, discount, end = float(timestep.reward), float(timestep.discount), False
-                if timestep.last():
-                    end = True
-                    last_observations[t, i] = networks.flatten(timestep.observation)
+            elif timestep.last():
+                last_observations[t, i] = networks.flatten(timestep.observation)
             running_return[i] += reward
             running_length[i] += 1
             if end:

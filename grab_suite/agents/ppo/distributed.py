@@ -71,6 +71,7 @@ from grab_suite.agents.ppo.acting import (
     batch_seeds,
     derive_seed,
     reseed,
+    step_environment,
 )
 from grab_suite.agents.ppo.config import PPOConfig
 from grab_suite.agents.ppo.learning import PPOLearner
@@ -209,17 +210,13 @@ def _collect_slots(
         next_rows: list[torch.Tensor] = []
         for j, env in enumerate(envs):
             slot = slots[j]
-            try:
-                timestep = env.step(env_actions[j])
-            except recoverable_errors as error:
+            timestep, reward, discount, end = step_environment(
+                env, env_actions[j], recoverable_errors, slot=slot, step=t
+            )
+            if timestep is None:
                 physics_errors += 1
-                _log.warning("environment %d raised %r at step %d; resetting it", slot, error, t)
-                reward, discount, end = 0.0, 0.0, True
-            else:
-                reward, discount, end = float(timestep.reward), float(timestep.discount), False
-                if timestep.last():
-                    end = True
-                    last_observations.append((t, slot, networks.flatten(timestep.observation)))
+            elif timestep.last():
+                last_observations.append((t, slot, networks.flatten(timestep.observation)))
             running_return[j] += reward
             running_length[j] += 1
             if end:
