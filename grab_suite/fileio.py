@@ -1,0 +1,121 @@
+"""Atomic file writes: a temporary file in the target's folder, fsync, then rename.
+
+A reader never sees a half-written file, a failed write leaves the previous
+file untouched and no temporary file behind, and new files get the usual
+permissions (``0o666`` less the umask) rather than ``mkstemp``'s ``0o600``; an
+existing file keeps its mode.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import tempfile
+import threading
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+
+__all__ = [
+    "atomic_path",
+    "write_bytes",
+    "write_json",
+    "write_npz",
+    "write_text",
+    "write_with",
+]
+
+_UMASK_LOCK = threading.Lock()
+
+
+def _default_mode(path: Path) -> int:
+    """The mode the target should end with: its current one, else 0o666 & ~umask."""
+    try:
+        return path.stat().st_mode & 0o7777
+    except FileNotFoundError:
+        pass
+    with _UMASK_LOCK:  # os.umask can only be read by setting it.
+        umask = os.umask(0o022)
+        os.umask(umask)
+    return 0o666 & ~umask
+
+
+def _fsync_directory(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # Not every platform opens directories.
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """Yields a temporary path beside ``path``; on success it replaces ``path``.
+
+    The temporary name keeps ``path``'s suffix (ffmpeg and ``np.savez`` pick
+    their format from it). The caller writes the temporary path by any means
+    (``torch.save``, a subprocess); it is then fsynced, given its mode and
+    renamed over ``path``. If the block raises, the temporary file is removed
+    and ``path`` is left as it was.
+    """
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    folder.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=f".tmp{path.suffix}")
+    os.close(fd)
+    temporary = Path(name)
+    try:
+        yield temporary
+        if not temporary.exists():
+            raise FileNotFoundError(f"nothing was written to the temporary file for {path}")
+        with open(temporary, "rb+") as f:
+            os.fsync(f.fileno())
+        os.chmod(temporary, _default_mode(path))
+        os.replace(temporary, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            temporary.unlink()
+        raise
+    _fsync_directory(folder)
+
+
+def write_with(path: str | os.PathLike[str], write: Callable[[BinaryIO], Any]) -> Path:
+    """Atomically writes ``path`` by calling ``write`` on a binary file object."""
+    with atomic_path(path) as temporary, open(temporary, "wb") as f:
+        write(f)
+        f.flush()
+    return Path(path)
+
+
+def write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
+    """Atomically writes ``data`` to ``path``."""
+    return write_with(path, lambda f: f.write(data))
+
+
+def write_text(path: str | os.PathLike[str], text: str, *, encoding: str = "utf-8") -> Path:
+    """Atomically writes ``text`` to ``path``."""
+    return write_bytes(path, text.encode(encoding))
+
+
+def write_json(path: str | os.PathLike[str], data: Any, *, indent: int | None = 2) -> Path:
+    """Atomically writes ``data`` as JSON (serialised first, so a bad value writes nothing)."""
+    return write_text(path, json.dumps(data, indent=indent) + "\n")
+
+
+def write_npz(
+    path: str | os.PathLike[str], arrays: Mapping[str, Any], *, compressed: bool = True
+) -> Path:
+    """Atomically writes ``arrays`` as an ``.npz`` archive (never pickled objects)."""
+    buffer = io.BytesIO()
+    save = np.savez_compressed if compressed else np.savez
+    save(buffer, **{key: np.asarray(value) for key, value in arrays.items()})
+    return write_bytes(path, buffer.getvalue())
