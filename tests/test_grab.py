@@ -7,8 +7,12 @@ bone. A GRAB sequence posed with known capsule-hand joint angles must then be
 imported back to those angles, that skeleton and that wrist trajectory.
 """
 
+import io
 import json
+import os
 import pickle
+import shlex
+import zipfile
 
 import numpy as np
 import pytest
@@ -228,3 +232,82 @@ def test_bad_sequence_names_key(tmp_path, mano_file):
     np.savez(path, **{k: np.array(v, dtype=object) for k, v in seq.items()})
     with pytest.raises(grab.GrabSequenceError, match="rhand.params.fullpose"):
         grab.convert_sequence(path, load_mano(mano_file))
+
+
+class _Marker:
+    """Pickles as a call to os.system that would create a marker file."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {shlex.quote(str(self.marker))}",))
+
+
+SYSTEM_GLOBAL = f"{os.system.__module__}.{os.system.__name__}"
+
+
+def _rewrite_sequence(path, **changes):
+    """Rewrites a sequence with members replaced (arrays, or raw ``.npy`` bytes)."""
+    with zipfile.ZipFile(path) as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    for key, value in changes.items():
+        if not isinstance(value, bytes):
+            buffer = io.BytesIO()
+            np.save(buffer, value, allow_pickle=True)
+            value = buffer.getvalue()
+        members[f"{key}.npy"] = value
+    with zipfile.ZipFile(path, "w") as z:
+        for name, data in members.items():
+            z.writestr(name, data)
+
+
+@pytest.mark.parametrize("member", ["framerate", "rhand"])
+def test_pickled_code_is_refused_not_run(tmp_path, mano_file, member):
+    grab_dir = tmp_path / "GRAB"
+    path, *_ = _write_sequence(grab_dir)
+    marker = tmp_path / "marker"
+    evil = _Marker(marker)
+    value = evil if member == "framerate" else {"params": {"transl": evil}, "vtemp": "x.ply"}
+    _rewrite_sequence(path, **{member: np.array(value, dtype=object)})
+    with pytest.raises(grab.GrabSequenceError) as info:
+        grab.read_sequence(path)
+    assert not marker.exists()
+    message = str(info.value)
+    assert str(path) in message and SYSTEM_GLOBAL in message and repr(member) in message
+    # `grab-suite convert` skips it with that reason, not as a missing key.
+    report = grab.convert_grab(grab_dir, mano_file, tmp_path / "out", progress=False)
+    assert not marker.exists()
+    (skipped,) = report["skipped"]
+    assert SYSTEM_GLOBAL in skipped["reason"] and "missing key" not in skipped["reason"]
+
+
+def _numpy1_npy(value):
+    """``.npy`` bytes of an object array as NumPy 1.x wrote them (protocol 3, numpy.core)."""
+    array = np.array(value, dtype=object)
+    buffer = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buffer, np.lib.format.header_data_from_array_1_0(array))
+    payload = pickle.dumps(array, protocol=3)
+    assert b"cnumpy._core.multiarray\n" in payload
+    return buffer.getvalue() + payload.replace(b"cnumpy._core.", b"cnumpy.core.")
+
+
+def test_numpy1_and_plain_members_load(tmp_path):
+    """GRAB's files were written by NumPy 1.x; plain (non-object) members load too."""
+    path, *_ = _write_sequence(tmp_path / "GRAB")
+    with np.load(path, allow_pickle=True) as data:  # the test's own file
+        seq = {k: data[k].item() for k in data.files}
+    members = {k: _numpy1_npy(v) for k, v in seq.items()}
+    members.update(framerate=np.array(60.0), n_frames=np.array(T))
+    _rewrite_sequence(path, **members)
+    seq = grab.read_sequence(path)
+    assert seq.frame_rate == 60.0 and seq.object_name == "cubemedium" and seq.subject == "s1"
+    np.testing.assert_array_equal(seq.contact_body[CONTACT, 100], 53)
+    assert seq.hand_transl.shape == (T, 3) and seq.contact_body.dtype == np.int64
+
+
+def test_unreadable_member_names_file_and_member(tmp_path):
+    path, *_ = _write_sequence(tmp_path / "GRAB")
+    _rewrite_sequence(path, gender=b"\x93NUMPY\x01\x00garbage")
+    with pytest.raises(grab.GrabSequenceError, match=r"cubemedium_lift\.npz.*'gender'"):
+        grab.read_sequence(path)

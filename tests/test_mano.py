@@ -413,3 +413,12 @@ def test_legacy_module_names(tmp_path: Path, model_files: types.SimpleNamespace)
         loaded = mano.load_mano(path)
     np.testing.assert_array_equal(loaded.J_regressor, model_files.arrays["J_regressor"].toarray())
     np.testing.assert_array_equal(loaded.posedirs, model_files.arrays["posedirs"])
+
+
+def test_python2_builtin_names(tmp_path: Path, model_files: types.SimpleNamespace) -> None:
+    """A protocol-2 pickle names built-ins as Python 2 did (``__builtin__.set``)."""
+    arrays = dict(model_files.arrays, bs_style={"lbs"}, bs_type=frozenset({"lrotmin"}))
+    path = _write_pickle(tmp_path / mano.MODEL_FILENAME, arrays)
+    assert b"c__builtin__\nset\n" in path.read_bytes()
+    loaded = mano.load_mano(path)
+    np.testing.assert_array_equal(loaded.hands_mean, model_files.arrays["hands_mean"])

@@ -7,6 +7,9 @@ is a 0-d object array: ``framerate`` (120), ``n_frames``, ``obj_name``,
 (T,24 PCA); ``vtemp``: the subject's hand template, a path relative to the
 GRAB folder), ``object`` (``params``: ``global_orient``, ``transl``) and
 ``contact`` (``body`` (T,10475) and ``object``: per-vertex part ids).
+Those object arrays are pickles; :func:`read_sequence` unpickles them with
+an unpickler that resolves only built-in containers and NumPy array types,
+so a sequence file cannot run code.
 
 For each sequence of a convex object (thesis Sec. 3.5) and a known intent:
 
@@ -31,13 +34,15 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import zipfile
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from grab_suite.data._pickle import RefusedGlobalError, RestrictedUnpickler
 from grab_suite.data.episode import INTENTS, Episode, write_episode_dir
 from grab_suite.data.mano import ManoModel, load_mano, mano_forward
 from grab_suite.data.retarget import fit_joint_angles, wrist_frame
@@ -147,16 +152,79 @@ class GrabSequence:
     object_mesh: str | None
 
 
+_NPY_HEADER_READERS = {
+    (1, 0): np.lib.format.read_array_header_1_0,
+    (2, 0): np.lib.format.read_array_header_2_0,
+}
+
+
+def _read_member(f: BinaryIO) -> np.ndarray:
+    """One ``.npy`` member: plain arrays without pickle, object arrays restricted."""
+    read_header = _NPY_HEADER_READERS.get(np.lib.format.read_magic(f))
+    if read_header is not None:
+        shape, _, dtype = read_header(f)
+        if dtype.hasobject:
+            # The rest of the member is a pickle of the whole array (np.save).
+            array = RestrictedUnpickler(f, encoding="latin1").load()
+            if not isinstance(array, np.ndarray) or array.shape != shape:
+                raise ValueError(
+                    f"its pickle holds {type(array).__name__} {getattr(array, 'shape', '')}, "
+                    f"not the array of shape {shape} its header declares"
+                )
+            return array
+    f.seek(0)
+    return np.lib.format.read_array(f, allow_pickle=False)
+
+
+def _read_npz(path: str) -> dict[str, np.ndarray]:
+    """The members of a GRAB ``.npz``, unpickling only built-in and NumPy types.
+
+    Raises:
+      GrabSequenceError: The file is not an ``.npz``, a member is unreadable,
+        or a member's pickle names any other global (code it would run).
+    """
+    try:
+        archive = zipfile.ZipFile(path)
+    except (OSError, zipfile.BadZipFile) as e:
+        raise GrabSequenceError(f"{path}: not a readable GRAB sequence (.npz): {e}") from e
+    data = {}
+    with archive:
+        for member in archive.namelist():
+            key = member.removesuffix(".npy")
+            if key == member:
+                raise GrabSequenceError(
+                    f"{path}: member {member!r} is not an .npy array; "
+                    "a GRAB sequence holds only .npy members"
+                )
+            try:
+                with archive.open(member) as f:
+                    data[key] = _read_member(f)
+            except RefusedGlobalError as e:
+                raise GrabSequenceError(
+                    f"{path}: member {key!r} pickles the global {e.qualified_name}; refused, "
+                    "since unpickling it could run code (a GRAB sequence holds only built-in "
+                    "containers and NumPy arrays). Check where this file came from."
+                ) from e
+            except Exception as e:  # zip, format and pickle errors
+                raise GrabSequenceError(
+                    f"{path}: member {key!r} is not a readable array ({type(e).__name__}: {e})"
+                ) from e
+    return data
+
+
 def read_sequence(path: str | os.PathLike[str], grab_dir: str | None = None) -> GrabSequence:
-    """Reads and checks one GRAB sequence file."""
+    """Reads and checks one GRAB sequence file (pickled members restricted, see above).
+
+    Raises:
+      FileNotFoundError: No file at ``path``.
+      GrabSequenceError: The file is unreadable, pickles a global other than
+        a built-in container or NumPy type, or lacks a key or has a wrong
+        shape; the message names the file and the member or key.
+    """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"GRAB sequence not found: {path}")
-    try:
-        with np.load(path, allow_pickle=True) as npz:
-            data = {k: npz[k] for k in npz.files}
-    except Exception as e:  # zip, pickle and format errors
-        raise GrabSequenceError(f"{path}: not a readable GRAB sequence: {e}") from e
+    data = _read_npz(path)
     n = int(_get(data, "n_frames", path))
     transl = _array(data, "rhand.params.transl", (n, 3), path)
     grab_dir = grab_dir or os.path.dirname(path)

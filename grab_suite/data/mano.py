@@ -25,9 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import importlib
 import os
-import pickle
 import types
 from collections.abc import Mapping
 from typing import Any
@@ -36,6 +34,8 @@ import numpy as np
 import scipy.sparse
 from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
+
+from grab_suite.data._pickle import RestrictedUnpickler
 
 __all__ = [
     "MANO_JOINT_NAMES",
@@ -168,57 +168,21 @@ def _chumpy_stand_in(module: str, name: str) -> type:
     return type(name, (_ChumpyStandIn,), {"chumpy_class": f"{module}.{name}"})
 
 
-# Built-ins a pickle of arrays, dicts and sparse matrices may reference
-# (pickle's own protocol-2 helpers and plain containers); nothing callable
-# with side effects.
-_SAFE_BUILTINS = frozenset(
-    {"object", "set", "frozenset", "list", "dict", "tuple", "int", "float", "complex", "bool"}
-    | {"str", "bytes", "bytearray", "slice"}
-)
+class _ManoUnpickler(RestrictedUnpickler):
+    """Adds chumpy stand-ins and scipy.sparse matrices to the restricted unpickler."""
 
-# NumPy globals used by array, dtype and scalar pickles, and the modules
-# that may name them (NumPy 1.x writes ``numpy.core.*``, NumPy 2.x
-# ``numpy._core.*``).
-_NUMPY_GLOBALS = frozenset({"_reconstruct", "scalar", "_frombuffer", "ndarray", "dtype", "matrix"})
-_NUMPY_MODULES = frozenset(
-    {"numpy"}
-    | {f"numpy.{core}.{sub}" for core in ("core", "_core") for sub in ("multiarray", "numeric")}
-)
-
-
-def _numpy_global(module: str, name: str) -> Any:
-    """A NumPy pickling helper, preferring NumPy 2's ``numpy._core`` home."""
-    if name in ("ndarray", "dtype", "matrix"):
-        return getattr(np, name)
-    for candidate in (module.replace("numpy.core", "numpy._core", 1), module):
-        try:
-            return getattr(importlib.import_module(candidate), name)
-        except (ImportError, AttributeError):
-            continue
-    raise pickle.UnpicklingError(f"unknown NumPy global {module}.{name}")
-
-
-class _ManoUnpickler(pickle.Unpickler):
-    """Unpickler that maps chumpy classes to stand-ins and allows little else."""
+    allowed = "a NumPy, scipy.sparse or chumpy class"
 
     def find_class(self, module: str, name: str) -> Any:
         if module == "chumpy" or module.startswith("chumpy."):
             return _chumpy_stand_in(module, name)
-        if module in _NUMPY_MODULES and name in _NUMPY_GLOBALS:
-            return _numpy_global(module, name)
         if module.startswith("scipy.sparse") and name.endswith(("_matrix", "_array")):
             # Old pickles name private or deprecated modules (scipy.sparse.csc);
             # the public namespace has every format class.
             cls = getattr(scipy.sparse, name, None)
             if isinstance(cls, type):
                 return cls
-        if module == "builtins" and name in _SAFE_BUILTINS:
-            return super().find_class(module, name)
-        if (module, name) in (("copyreg", "_reconstructor"), ("_codecs", "encode")):
-            return super().find_class(module, name)
-        raise pickle.UnpicklingError(
-            f"refusing to load global {module}.{name} (not a NumPy, scipy.sparse or chumpy class)"
-        )
+        return super().find_class(module, name)
 
 
 def _candidate_paths(path: str | os.PathLike) -> list[str]:
