@@ -24,8 +24,8 @@ import dm_env
 import numpy as np
 from dm_env import specs
 
-from grab_suite.agents.reflex import ReflexConfig, reflex_multiplier
 from grab_suite.entities import FINGERS
+from grab_suite.reflex_law import ReflexConfig, reflex_multiplier
 
 __all__ = ["DEFAULT_GRIP_SCALE", "FingerGripAction", "ReflexGripAction"]
 
@@ -106,7 +106,7 @@ class FingerGripAction(dm_env.Environment):
 class ReflexGripAction(FingerGripAction):
     """Grip scales added to the slip reflex's: residual policy learning on a reflex.
 
-    Each step the slip reflex (``grab_suite.agents.reflex``) updates its
+    Each step the slip reflex law (``grab_suite.reflex_law``) updates its
     per-finger multipliers m from the observation's ``slip_prediction`` and
     the agent's grip scales u are added on top:
 

@@ -1,63 +1,28 @@
 """A non-learned slip reflex: squeeze the fingers that are about to slip.
 
-People hold objects with a 10-40% safety margin above the slip limit and
-raise their grip force within about 100 ms of a slip (thesis Sec. 1.1). The
-reflex does the same with the task's slip prediction (thesis Sec. 3.9): for
-each finger, the imminence of slip is 1 - (normalised time to the earliest
-predicted slip of its three segments), 0 when no slip is predicted within the
-horizon and 1 when it is predicted now. The finger's joint forces are its
-initial forces times a multiplier
-
-    m_f(t) = max(1 + gain * imminence_f(t),  1 + (m_f(t-1) - 1) * decay)
-
-that jumps with predicted slip and relaxes back to 1 with ``decay`` per
-control step (a squeeze outlasts its trigger, as a human grip does). With
-``share`` > 0 each finger also takes that fraction of the strongest finger's
-raise: the object slips as a whole, and opposing fingers must squeeze
-together to stay in balance.
-
-It is an acme ``Actor`` for ``action_mode='residual'`` tasks whose
-observation has ``slip_prediction`` (the ``full`` preset). It holds the
-baseline (a zero residual) on an episode's first step and reads the initial
-joint forces from the ``joints_torque`` that step reports (the motor forces
-of the last step; zero at the reset, when none has been applied).
+``SlipReflex`` is an acme ``Actor`` that applies the reflex law of
+``grab_suite.reflex_law`` (per-finger force multipliers that jump with
+predicted slip and decay back to 1; ``ReflexConfig`` and
+``reflex_multiplier`` are re-exported here). It is for
+``action_mode='residual'`` tasks whose observation has ``slip_prediction``
+(the ``full`` preset). It holds the baseline (a zero residual) on an
+episode's first step and reads the initial joint forces from the
+``joints_torque`` that step reports (the motor forces of the last step; zero
+at the reset, when none has been applied).
 """
 
 from __future__ import annotations
 
-import dataclasses
-
+import acme
 import dm_env
 import numpy as np
 
-from grab_suite._acme import acme
 from grab_suite.entities import FINGERS
+from grab_suite.reflex_law import ReflexConfig, reflex_multiplier
 
 __all__ = ["ReflexConfig", "SlipReflex", "reflex_multiplier"]
 
-_SEGMENTS_PER_FINGER = 3  # CONTACT_SEGMENTS: proximal, middle, distal per finger
 _JOINTS_PER_FINGER = 4  # JOINT_NAMES: 4 per finger, thumb first
-
-
-@dataclasses.dataclass(frozen=True)
-class ReflexConfig:
-    """Reflex parameters.
-
-    Attributes:
-      gain: Force multiplier raise at imminence 1 (0.5: 50% more force, the
-        upper end of the human safety margin, Sec. 1.1, plus its reaction).
-      decay: Per-control-step decay of the raise (0.97 at 10 ms: a time
-        constant of about 0.33 s).
-      share: Fraction of the strongest finger's raise every finger takes.
-    """
-
-    gain: float = 0.5
-    decay: float = 0.97
-    share: float = 0.5
-
-    def __post_init__(self) -> None:
-        if not (self.gain >= 0 and 0 <= self.decay < 1 and 0 <= self.share <= 1):
-            raise ValueError(f"invalid reflex parameters {self}")
 
 
 def _key(observation: dict[str, np.ndarray], suffix: str) -> np.ndarray:
@@ -68,23 +33,6 @@ def _key(observation: dict[str, np.ndarray], suffix: str) -> np.ndarray:
         f"the slip reflex needs the observation {suffix!r}; got {sorted(observation)} "
         "(use a task with slip inputs, e.g. stabilize_exponential, in residual mode)"
     )
-
-
-def reflex_multiplier(
-    config: ReflexConfig, previous: np.ndarray, slip_prediction: np.ndarray
-) -> np.ndarray:
-    """One step of the reflex: the new per-finger multipliers (thumb first).
-
-    Args:
-      config: The reflex parameters.
-      previous: (5,) multipliers of the last step (ones at the start).
-      slip_prediction: (15,) normalised times to predicted slip per segment.
-    """
-    tau = np.asarray(slip_prediction, dtype=np.float64).reshape(len(FINGERS), _SEGMENTS_PER_FINGER)
-    imminence = 1.0 - np.clip(tau.min(axis=1), 0.0, 1.0)
-    raise_ = np.maximum(config.gain * imminence, (previous - 1.0) * config.decay)
-    raise_ = np.maximum(raise_, config.share * raise_.max())
-    return 1.0 + raise_
 
 
 class SlipReflex(acme.core.Actor):
