@@ -27,11 +27,12 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
+import acme
 import numpy as np
 from scipy import stats
 from tqdm import tqdm
 
-from grab_suite._acme import acme
+from grab_suite import fileio
 from grab_suite.data import Episode, load_episodes
 from grab_suite.transfer import is_usable
 
@@ -441,9 +442,7 @@ def write_evaluation_report(
         }
         for split, block in evaluation.items()
     }
-    from grab_suite.experiment import write_json_atomic
-
-    write_json_atomic(os.path.join(out, "evaluation.json"), data)
+    fileio.write_json(os.path.join(out, "evaluation.json"), data)
 
     figures = []
     # Figs. 4.6-4.8: stable-duration histograms, controller against baseline, per split.
@@ -537,11 +536,7 @@ def write_evaluation_report(
         "the controller's mean grip force (linear interpolation), minus one.",
         "",
     ]
-    path = os.path.join(out, "report.md")
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        f.write("\n".join(lines))
-    os.replace(tmp, path)
+    fileio.write_text(os.path.join(out, "report.md"), "\n".join(lines))
     return out
 
 
@@ -569,12 +564,4 @@ def plot_training_curves(run: str | os.PathLike[str], out: str | os.PathLike[str
 
 
 def _save_figure(fig, out: str, name: str) -> str:
-    import matplotlib.pyplot as plt
-
-    path = os.path.join(out, name)
-    tmp = os.path.join(out, f".tmp{os.getpid()}_{name}")
-    fig.tight_layout()
-    fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return os.fspath(fileio.write_figure(os.path.join(out, name), fig))

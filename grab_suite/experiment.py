@@ -19,11 +19,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["DEFAULT_OVERGRIPS", "run_experiment", "write_json_atomic"]
+from grab_suite import fileio
+
+__all__ = ["DEFAULT_OVERGRIPS", "print_summary", "run_experiment", "summary_rows"]
 
 # The thesis's 20% (Sec. 4.2) and two harder constant squeezes for the
 # Pareto curve.
@@ -31,23 +32,14 @@ DEFAULT_OVERGRIPS = (1.2, 1.8, 2.4)
 # The short training run: a few minutes of this machine (2 cores) with slip
 # inputs; the shipped policy (grab_suite/pretrained) is the long run.
 DEFAULT_TRAIN_BATCHES = 4
+# The evaluations of the report: (name, folder).
+SHORT_RUN_EVALUATION = ("short improved run", "evaluation_short_run")
+PRETRAINED_EVALUATION = ("pretrained policy", "evaluation_pretrained")
 SHORT_RUN = {"batch_size": 2048, "num_envs": 8, "num_minibatches": 16, "checkpoint_every": 2}
 
 
-def write_json_atomic(path: str | os.PathLike[str], data: Any) -> None:
-    """Writes JSON to a temporary file in the same folder, then renames it."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+# Transitional alias while callers move to grab_suite.fileio.
+write_json_atomic = fileio.write_json
 
 
 def _time_constants(slip: dict[str, Any]) -> dict[str, dict[str, float]]:
@@ -99,9 +91,9 @@ def run_experiment(
             progress=progress,
             **{**SHORT_RUN, "batch_size": train_batch_size},
         )
-        evaluations.append(("short improved run", "evaluation_short_run", run))
+        evaluations.append((*SHORT_RUN_EVALUATION, run))
     try:
-        evaluations.append(("pretrained policy", "evaluation_pretrained", pretrained_run()))
+        evaluations.append((*PRETRAINED_EVALUATION, pretrained_run()))
     except FileNotFoundError:
         pass  # an installation without the shipped policy
     for _, folder, run in evaluations:
@@ -113,6 +105,7 @@ def run_experiment(
             max_episodes=max_episodes,
             progress=progress,
         )
+    rows = summary_rows(out_dir, [(name, folder) for name, folder, _ in evaluations])
     lines = [
         "# grab_suite experiment report",
         "",
@@ -125,20 +118,11 @@ def run_experiment(
         "- slip characterisation: `slip/slip_characterization.json` and figures in `slip/`",
     ]
     lines += [f"- [{name}]({folder}/report.md)" for name, folder, _ in evaluations]
-    lines += [""]
-    for name, folder, _ in evaluations:
-        with open(os.path.join(out_dir, folder, "evaluation.json")) as f:
-            data = json.load(f)
-        lines += [f"## {name} (test split, {data['n_episodes']} episodes)", ""]
-        lines += ["| controller | mean stable duration (s) | change (%) | Pareto margin (%) |"]
-        lines += ["|---|---|---|---|", f"| baseline | {data['baseline_mean_s']:.3f} | | |"]
-        for controller, c in data["splits"]["test"]["comparison"].items():
-            lines.append(
-                f"| {controller} | {c['policy_mean_s']:.3f} | {c['mean_change_pct']:+.1f} "
-                f"| {c['pareto_margin_pct']:+.1f} |"
-            )
-        lines += [""]
+    lines += ["", "## Test split against the constant-force baseline", ""]
+    lines += ["| " + " | ".join(SUMMARY_COLUMNS) + " |", "|---" * len(SUMMARY_COLUMNS) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
     lines += [
+        "",
         "## Slip characterisation",
         "",
         "| solref time constant | analytic m*g/mu (N) | detected threshold (N) |",
@@ -149,9 +133,60 @@ def run_experiment(
             f"| {key} | {value['analytic_threshold_N']:.4f} | {value['detected_threshold_N']:.4f} |"
         )
     lines.append("")
-    os.makedirs(out_dir, exist_ok=True)
-    path = os.path.join(out_dir, "report.md")
-    with open(path + ".tmp", "w", encoding="utf-8") as f:
-        f.write("\n".join(lines))
-    os.replace(path + ".tmp", path)
+    fileio.write_text(os.path.join(out_dir, "report.md"), "\n".join(lines))
     return out_dir
+
+
+SUMMARY_COLUMNS = (
+    "evaluation",
+    "controller",
+    "episodes",
+    "mean stable duration (s)",
+    "change (%)",
+    "Pareto margin (%)",
+)
+
+
+def summary_rows(
+    out_dir: str | os.PathLike[str], evaluations: Sequence[tuple[str, str]]
+) -> list[tuple[str, ...]]:
+    """The report's summary: one row per controller of each (name, folder) evaluation."""
+    rows: list[tuple[str, ...]] = []
+    for name, folder in evaluations:
+        path = os.path.join(out_dir, folder, "evaluation.json")
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+        n = str(data["n_episodes"])
+        rows.append(
+            (name, "baseline (constant forces)", n, f"{data['baseline_mean_s']:.3f}", "", "")
+        )
+        for controller, c in data["splits"]["test"]["comparison"].items():
+            rows.append(
+                (
+                    name,
+                    controller,
+                    n,
+                    f"{c['policy_mean_s']:.3f}",
+                    f"{c['mean_change_pct']:+.1f}",
+                    f"{c['pareto_margin_pct']:+.1f}",
+                )
+            )
+    return rows
+
+
+def print_summary(out_dir: str | os.PathLike[str]) -> None:
+    """Prints the summary table of ``out_dir/report.md`` in the terminal."""
+    from rich.console import Console
+    from rich.table import Table
+
+    folders = [
+        (name, folder)
+        for name, folder in (SHORT_RUN_EVALUATION, PRETRAINED_EVALUATION)
+        if os.path.exists(os.path.join(out_dir, folder, "evaluation.json"))
+    ]
+    table = Table(title="Test split against the constant-force baseline")
+    for column in SUMMARY_COLUMNS:
+        table.add_column(column, justify="left" if column in SUMMARY_COLUMNS[:2] else "right")
+    for row in summary_rows(out_dir, folders):
+        table.add_row(*row)
+    Console().print(table)

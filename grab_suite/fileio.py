@@ -23,6 +23,7 @@ import numpy as np
 __all__ = [
     "atomic_path",
     "write_bytes",
+    "write_figure",
     "write_json",
     "write_npz",
     "write_text",
@@ -119,3 +120,16 @@ def write_npz(
     save = np.savez_compressed if compressed else np.savez
     save(buffer, **{key: np.asarray(value) for key, value in arrays.items()})
     return write_bytes(path, buffer.getvalue())
+
+
+def write_figure(path: str | os.PathLike[str], fig: Any, *, dpi: int = 110) -> Path:
+    """Atomically saves a matplotlib figure (format from the suffix) and closes it."""
+    import matplotlib.pyplot as plt
+
+    try:
+        fig.tight_layout()
+        with atomic_path(path) as temporary:
+            fig.savefig(temporary, dpi=dpi, format=Path(path).suffix.lstrip(".") or "png")
+    finally:
+        plt.close(fig)
+    return Path(path)

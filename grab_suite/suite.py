@@ -26,12 +26,10 @@ from typing import Any
 from dm_control import composer
 from dm_control.utils import containers
 
-from grab_suite import physics_defaults
 from grab_suite.data import Episode, load_episodes
 from grab_suite.entities import PROP_SIZES, make_prop
 from grab_suite.environment import GraspEnvironment
-from grab_suite.observables.presets import ObservationSettings
-from grab_suite.tasks import DEFAULT_CONTROL_TIMESTEP, DEFAULT_SLIP_HORIZON, make_task
+from grab_suite.tasks import TaskConfig, check_random, make_task
 from grab_suite.transfer import is_usable
 
 __all__ = [
@@ -67,16 +65,13 @@ def _build(
     split: str = "all",
     episodes: str | os.PathLike[str] | Sequence[Episode] | None = None,
     intents: Sequence[str] | None = None,
-    action_mode: str = "absolute",
-    control_timestep: float = DEFAULT_CONTROL_TIMESTEP,
-    physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
-    observation_settings: str | ObservationSettings | None = None,
-    slip_horizon: int = DEFAULT_SLIP_HORIZON,
     environment_kwargs: Mapping[str, Any] | None = None,
+    **options: Any,
 ) -> composer.Environment:
-    """The one place where a named task is wired (STYLE.md lesson 4)."""
-    if observation_settings is None:
-        observation_settings = "full" if slip else "no_slip"
+    """The one place where a named task is wired; ``options`` are ``TaskConfig`` fields."""
+    options.setdefault("observation_settings", "full" if slip else "no_slip")
+    config = TaskConfig.make(reward=reward, **options)  # validated before any work
+    check_random(random)
     objects = list(OBJECT_DOMAINS) if domain == "all" else [domain]
     if episodes is None or isinstance(episodes, (str, os.PathLike)):
         chosen = load_episodes(episodes, split=split, objects=objects, intents=intents)
@@ -93,15 +88,9 @@ def _build(
             f"no usable episodes for domain {domain!r} (split={split!r}, intents={intents!r})"
         )
     names = sorted({e.object_name for e in chosen})
+    params = config.physics_params
     task = make_task(
-        {name: make_prop(name, params=physics_params) for name in names},
-        episodes=chosen,
-        reward=reward,
-        action_mode=action_mode,
-        control_timestep=control_timestep,
-        physics_params=physics_params,
-        observation_settings=observation_settings,
-        slip_horizon=slip_horizon,
+        {name: make_prop(name, params=params) for name in names}, episodes=chosen, config=config
     )
     # A diverging simulation ends its episode (flagged in the task's
     # episode_metrics) instead of raising PhysicsError into a training run.
@@ -144,10 +133,15 @@ ALL_TASKS: tuple[tuple[str, str], ...] = tuple(
     (domain, task) for domain in DOMAINS for task in _SUITES[domain]
 )
 
-_TASK_KWARGS = tuple(
-    p
-    for p in inspect.signature(_build).parameters
-    if p not in ("domain", "reward", "slip", "environment_kwargs")
+# What task_kwargs may hold: the episode choice and seed, and every TaskConfig
+# field but the reward, which the task name sets.
+_TASK_KWARGS = (
+    *(
+        p
+        for p in inspect.signature(_build).parameters
+        if p not in ("domain", "reward", "slip", "environment_kwargs", "options")
+    ),
+    *(f for f in TaskConfig.field_names() if f != "reward"),
 )
 
 
@@ -169,21 +163,18 @@ def load(
     Args:
       domain_name: One of ``DOMAINS``.
       task_name: One of ``TASK_NAMES``.
-      task_kwargs: Task options: ``random`` (seed or RandomState, as in
-        dm_control's suite), ``split`` (``all``/``train``/``test``),
-        ``episodes`` (a directory of episodes, or a list of ``Episode``),
-        ``intents`` (GRAB intents to keep), ``action_mode`` (``absolute``
-        joint forces, or ``residual`` offsets from the episode's initial
-        forces, whose zero action is the constant-force baseline),
-        ``control_timestep`` (s),
-        ``physics_params`` (a ``PhysicsParameters``) and
-        ``observation_settings`` (``full``/``no_slip``/``proprio_only`` or an
-        ``ObservationSettings``; default by task name) and ``slip_horizon``
-        (physics steps the slip prediction looks ahead).
+      task_kwargs: ``random`` (seed or RandomState, as in dm_control's
+        suite), ``split`` (``all``/``train``/``test``), ``episodes`` (a
+        directory of episodes, or a list of ``Episode``), ``intents`` (GRAB
+        intents to keep), and any ``grab_suite.tasks.TaskConfig`` field but
+        ``reward`` (``action_mode``, ``control_timestep``,
+        ``observation_settings`` (default by task name), ``slip_horizon``,
+        ``grasp_loss``, ``physics_params``, ``slip_detector``).
       environment_kwargs: Passed on to ``composer.Environment``.
 
     Raises:
-      ValueError: unknown domain or task name (the message lists valid ones).
+      ValueError: unknown domain or task name (the message lists valid ones),
+        or an invalid task option (the message names it).
       TypeError: unknown key in ``task_kwargs``.
     """
     if domain_name not in _SUITES:

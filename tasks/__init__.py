@@ -12,35 +12,40 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from grab_suite.tasks.grasp_stability import (
+from grab_suite.tasks.config import (
     ACTION_MODES,
     DEFAULT_CONTROL_TIMESTEP,
-    DEFAULT_GRIP_FRACTION,
     DEFAULT_SLIP_HORIZON,
+    MAX_SLIP_HORIZON,
     REWARDS,
     GraspLoss,
+    TaskConfig,
+    check_random,
+)
+from grab_suite.tasks.grasp_stability import (
+    DEFAULT_GRIP_FRACTION,
     GraspStability,
-    hand_object_normal_force,
-    solve_constraint_forces,
     untransferred_joint_forces,
 )
 from grab_suite.tasks.stand_in_grasp import StandInGrasp, close_fingers, stand_in_episode
 
-from grab_suite import physics_defaults
 from grab_suite.data import Episode
 from grab_suite.data.synthetic import synthesize_for_prop
 from grab_suite.entities import CapsuleHand, GraspArena, HandSkeleton, MocapWrist, Prop
-from grab_suite.observables.presets import ObservationSettings
+from grab_suite.observables.contacts import hand_object_normal_force, solve_constraint_forces
 
 __all__ = [
     "ACTION_MODES",
     "DEFAULT_CONTROL_TIMESTEP",
     "DEFAULT_GRIP_FRACTION",
     "DEFAULT_SLIP_HORIZON",
+    "MAX_SLIP_HORIZON",
     "REWARDS",
     "GraspLoss",
     "GraspStability",
     "StandInGrasp",
+    "TaskConfig",
+    "check_random",
     "close_fingers",
     "hand_object_normal_force",
     "make_task",
@@ -54,15 +59,10 @@ def make_task(
     prop: Prop | Sequence[Prop] | Mapping[str, Prop],
     *,
     episodes: Sequence[Episode] | None = None,
-    reward: str = "constant",
-    action_mode: str = "absolute",
+    config: TaskConfig | None = None,
     skeleton: HandSkeleton | None = None,
-    control_timestep: float = DEFAULT_CONTROL_TIMESTEP,
-    grasp_loss: GraspLoss | None = None,
-    physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
-    observation_settings: str | ObservationSettings = "full",
-    slip_horizon: int = DEFAULT_SLIP_HORIZON,
     synthesis: Mapping[str, Any] | None = None,
+    **options: Any,
 ) -> GraspStability:
     """Builds a GraspStability task around any prop(s).
 
@@ -71,34 +71,38 @@ def make_task(
         from object name to prop. Props are keyed by their MJCF model name,
         which for the GRAB objects is the object name (``cube_medium``).
       episodes: The episodes to draw from; each names its object and subject.
-        If None, one still-wrist stand-in episode per prop is made
-        (``stand_in_episode``), with ``skeleton``'s hand.
-      reward: ``"constant"`` (Eq. 3.16) or ``"exponential"`` (Eq. 3.17).
-      action_mode: ``"absolute"`` joint forces or ``"residual"`` offsets from
-        each episode's initial forces (a zero action is the baseline).
-      skeleton: The hand for stand-in episodes; the default adult hand if None.
-      control_timestep: Seconds per agent step.
-      grasp_loss: Grasp-loss criterion; ``GraspLoss()`` if None.
-      physics_params: Physics and contact parameters for the whole model.
-      observation_settings: Preset name or ``ObservationSettings`` (Table 3.3).
-      slip_horizon: Physics steps the slip prediction looks ahead.
+        If None, grasps are synthesised and transferred for each prop
+        (``synthesize_for_prop``, cached), with ``skeleton``'s hand.
+      config: The task's options (``TaskConfig``; its defaults if None).
+      skeleton: The hand for synthesised episodes; the default adult hand if None.
       synthesis: Keyword arguments for ``synthesize_for_prop`` when
         ``episodes`` is None (``n_subjects``, ``intents``, ``seed``,
         ``workers``, ``progress``, ``cache``, ``transfer_config``).
+      **options: ``TaskConfig`` fields that override ``config``'s
+        (``reward``, ``action_mode``, ``control_timestep``,
+        ``observation_settings``, ``slip_horizon``, ``grasp_loss``,
+        ``physics_params``, ``slip_detector``).
 
     Raises:
-      TypeError: ``prop`` is not a prop or a collection of props.
-      ValueError: a prop without episodes has no usable synthesised grasp, or
-        the episodes do not fit the props.
+      TypeError: ``prop`` is not a prop or a collection of props, or an
+        option is not a ``TaskConfig`` field.
+      ValueError: an invalid option, a prop without episodes has no usable
+        synthesised grasp, or the episodes do not fit the props.
     """
+    config = TaskConfig.make(config, **options)
+    physics_params = config.physics_params
     if isinstance(prop, Prop):
         props = {prop.mjcf_model.model: prop}
     elif isinstance(prop, Mapping):
         props = dict(prop)
+    elif isinstance(prop, Sequence) and not isinstance(prop, str):
+        props = {p.mjcf_model.model if isinstance(p, Prop) else repr(p): p for p in prop}
     else:
-        props = {p.mjcf_model.model: p for p in prop}
+        props = {}
     if not props or not all(isinstance(p, Prop) for p in props.values()):
-        raise TypeError("prop must be a Prop, or a non-empty sequence or mapping of Props")
+        raise TypeError(
+            f"prop must be a Prop, or a non-empty sequence or mapping of Props, got {prop!r}"
+        )
     if episodes is None:
         kwargs = {"skeleton": skeleton, "params": physics_params, **(synthesis or {})}
         episodes = [
@@ -110,6 +114,8 @@ def make_task(
             for e in synthesize_for_prop(p, **kwargs)
         ]
     episodes = list(episodes)
+    if not episodes:
+        raise ValueError("make_task needs at least one episode")
     skeletons: dict[str, HandSkeleton] = {}
     for episode in episodes:
         known = skeletons.setdefault(episode.subject, episode.skeleton)
@@ -125,17 +131,4 @@ def make_task(
     wrist = MocapWrist(
         arena.mjcf_model, hands[episodes[0].subject].root_body, solref=physics_params.weld_solref
     )
-    return GraspStability(
-        arena,
-        hands,
-        props,
-        episodes,
-        reward=reward,
-        action_mode=action_mode,
-        control_timestep=control_timestep,
-        grasp_loss=GraspLoss() if grasp_loss is None else grasp_loss,
-        physics_params=physics_params,
-        observation_settings=observation_settings,
-        slip_horizon=slip_horizon,
-        wrist=wrist,
-    )
+    return GraspStability(arena, hands, props, episodes, config, wrist=wrist)

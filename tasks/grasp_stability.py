@@ -15,7 +15,7 @@ by ``object_name``), and the episodes to draw from. Each episode:
   (thesis Sec. 3.8), resampled once per episode at the physics rate; the hand
   follows through a weld (solref ``PhysicsParameters.weld_solref``).
 
-Episodes that have not been through transfer (issue 4) have no inferred
+Episodes that have not been through transfer have no inferred
 forces yet: the fingers expected in contact then press with
 ``DEFAULT_GRIP_FRACTION`` of their flexion motors' limits.
 
@@ -49,39 +49,45 @@ import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 from dm_env import specs
+from grab_suite.tasks.config import (
+    ACTION_MODES,
+    DEFAULT_CONTROL_TIMESTEP,
+    DEFAULT_SLIP_HORIZON,
+    REWARDS,
+    GraspLoss,
+    TaskConfig,
+)
 
 from grab_suite import physics_defaults
 from grab_suite.data import Episode, episode_trajectory
 from grab_suite.entities import CapsuleHand, GraspArena, MocapWrist, Prop
 from grab_suite.geometry import quat_to_mat
-from grab_suite.observables import SlipDetectorConfig
 from grab_suite.observables import presets as obs_presets
+from grab_suite.observables.contacts import (
+    SegmentContacts,
+    hand_object_normal_force,
+    solve_constraint_forces,
+)
 from grab_suite.observables.prediction import SlipPredictor
 
 __all__ = [
     "ACTION_MODES",
     "DEFAULT_CONTROL_TIMESTEP",
     "DEFAULT_GRIP_FRACTION",
+    "DEFAULT_SLIP_HORIZON",
     "REWARDS",
     "GraspLoss",
     "GraspStability",
+    "TaskConfig",
     "hand_object_normal_force",
     "solve_constraint_forces",
     "untransferred_joint_forces",
 ]
 
-# Control period in s. The human frictional grip response takes about 100 ms
-# (thesis Sec. 1.1); a 10 ms period lets a policy act ten times within it,
-# with 10 physics substeps of 1 ms (thesis Sec. 3.11).
-DEFAULT_CONTROL_TIMESTEP = 0.01
-
 # Joint forces of an episode without transfer: this fraction of each flexion
 # motor's limit on the fingers expected in contact (a light grip, about 5-15 N
 # at the fingertip for the default motor limits).
 DEFAULT_GRIP_FRACTION = 0.03
-
-REWARDS = ("constant", "exponential")
-ACTION_MODES = ("absolute", "residual")
 
 # MuJoCo warnings that mean the simulation has diverged (mjtWarning): a bad
 # qpos/qvel/qacc makes MuJoCo reset the state to the model's reference pose.
@@ -94,73 +100,6 @@ _DIVERGENCE_WARNINGS = tuple(
         mujoco.mjtWarning.mjWARN_BADCTRL,
     )
 )
-
-# Slip prediction horizon in physics steps: 100 ms, the human frictional grip
-# response time (thesis Sec. 1.1): what a reflex could still act on.
-DEFAULT_SLIP_HORIZON = 100
-# Distance sensors report at most this (m): beyond it a segment is simply
-# out of contact for the slip detector.
-_DISTANCE_CUTOFF = 0.01
-
-
-@dataclasses.dataclass(frozen=True)
-class GraspLoss:
-    """When a grasp counts as lost.
-
-    The object's pose is taken relative to the wrist (the hand's root body)
-    and compared with its pose at the start of the episode. The grasp is lost
-    as soon as the object has moved more than ``max_displacement`` (m) or
-    turned more than ``max_rotation_deg`` (deg).
-    """
-
-    max_displacement: float = 0.02
-    max_rotation_deg: float = 30.0
-
-    def __post_init__(self) -> None:
-        if not (self.max_displacement > 0 and self.max_rotation_deg > 0):
-            raise ValueError(f"GraspLoss thresholds must be positive, got {self}")
-
-    def is_lost(self, displacement: float, rotation_rad: float) -> bool:
-        return bool(
-            displacement > self.max_displacement or rotation_rad > np.radians(self.max_rotation_deg)
-        )
-
-
-def solve_constraint_forces(physics: mjcf.Physics) -> None:
-    """Makes ``efc_force`` match the current contacts.
-
-    dm_control's ``Physics.step`` runs ``mj_step2`` then ``mj_step1``: after a
-    step, ``data.contact`` holds the new state's contacts while ``efc_force``
-    still holds the previous solve, so ``mj_contactForce`` would read stale,
-    mismatched forces. This runs the rest of the forward pass on the current
-    state (actuation, acceleration, constraint solve). It does not touch
-    ``qacc_warmstart``, so the next step is unchanged.
-    """
-    m, d = physics.model.ptr, physics.data.ptr
-    mujoco.mj_fwdActuation(m, d)
-    mujoco.mj_fwdAcceleration(m, d)
-    mujoco.mj_fwdConstraint(m, d)
-
-
-def hand_object_normal_force(
-    physics: mjcf.Physics, hand_geom_ids: np.ndarray, object_geom_id: int
-) -> float:
-    """Total normal force (N) of all hand-object contacts, from ``mj_contactForce``.
-
-    Reads the constraint forces as they are; call ``solve_constraint_forces``
-    first after a dm_control step.
-    """
-    total = 0.0
-    wrench = np.zeros(6)
-    contacts = physics.data.contact
-    for i in range(physics.data.ncon):
-        g1, g2 = contacts.geom1[i], contacts.geom2[i]
-        if (g1 == object_geom_id and g2 in hand_geom_ids) or (
-            g2 == object_geom_id and g1 in hand_geom_ids
-        ):
-            mujoco.mj_contactForce(physics.model.ptr, physics.data.ptr, i, wrench)
-            total += wrench[0]  # contact frame x is the normal
-    return total
 
 
 def untransferred_joint_forces(
@@ -215,16 +154,10 @@ class GraspStability(composer.Task):
         hands: Mapping[str, CapsuleHand],
         props: Mapping[str, Prop],
         episodes: Sequence[Episode],
+        config: TaskConfig | None = None,
         *,
-        reward: str = "constant",
-        action_mode: str = "absolute",
-        control_timestep: float = DEFAULT_CONTROL_TIMESTEP,
-        grasp_loss: GraspLoss = GraspLoss(),
-        physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
-        observation_settings: str | obs_presets.ObservationSettings = "full",
-        slip_horizon: int = DEFAULT_SLIP_HORIZON,
-        slip_detector: SlipDetectorConfig = SlipDetectorConfig(),
         wrist: MocapWrist | None = None,
+        **options: object,
     ) -> None:
         """Wires the entities into a task.
 
@@ -233,33 +166,20 @@ class GraspStability(composer.Task):
           hands: A capsule hand per subject (``Episode.subject``).
           props: A prop per object (``Episode.object_name``).
           episodes: The episodes to draw from (at least one).
-          reward: One of ``REWARDS``.
-          action_mode: One of ``ACTION_MODES``: absolute joint forces, or
-            offsets from the episode's initial forces (zero = the baseline).
-          control_timestep: Seconds per agent step; a multiple of the physics
-            timestep.
-          grasp_loss: The grasp-loss criterion that terminates episodes.
-          physics_params: Contact parameters applied to the whole model.
-          observation_settings: A preset name (``full``, ``no_slip``,
-            ``proprio_only``) or ``ObservationSettings`` (thesis Table 3.3).
-          slip_horizon: Physics steps the slip prediction looks ahead.
-          slip_detector: Window and threshold of the zero-crossing detector.
+          config: The task's options (``TaskConfig``; its defaults if None).
           wrist: The mocap wrist target in ``arena`` (``MocapWrist``); welded to
             each episode's hand. None: one is made with
             ``physics_params.weld_solref``.
+          **options: ``TaskConfig`` fields that override ``config``'s.
+
+        Raises:
+          TypeError: an option is not a ``TaskConfig`` field.
+          ValueError: an invalid option, or episodes without their hand or prop.
         """
-        if reward not in REWARDS:
-            raise ValueError(f"unknown reward {reward!r}; valid: {', '.join(REWARDS)}")
-        if action_mode not in ACTION_MODES:
-            raise ValueError(
-                f"unknown action_mode {action_mode!r}; valid: {', '.join(ACTION_MODES)}"
-            )
-        n_sub = control_timestep / physics_params.timestep
-        if not (control_timestep > 0 and abs(n_sub - round(n_sub)) < 1e-9):
-            raise ValueError(
-                f"control_timestep {control_timestep!r} must be a positive multiple of the "
-                f"physics timestep {physics_params.timestep!r}"
-            )
+        config = TaskConfig.make(config, **options)
+        self._config = config
+        physics_params = config.physics_params
+        n_sub = config.control_substeps
         episodes = list(episodes)
         if not episodes:
             raise ValueError("GraspStability needs at least one episode")
@@ -274,11 +194,11 @@ class GraspStability(composer.Task):
         self._hands = dict(hands)
         self._props = dict(props)
         self._episodes = episodes
-        self._reward = reward
-        self._action_mode = action_mode
+        self._reward = config.reward
+        self._action_mode = config.action_mode
         self._diverged = False
         self._warnings_at_reset = np.zeros(len(_DIVERGENCE_WARNINGS), dtype=int)
-        self._grasp_loss = grasp_loss
+        self._grasp_loss = config.grasp_loss
         self._params = physics_params
         self._plans: dict[str, _EpisodePlan] = {}
         self._episode_index = {e.id: i for i, e in enumerate(episodes)}
@@ -302,42 +222,18 @@ class GraspStability(composer.Task):
             )
         wrist.weld_to(self._hand.root_body)
         self._wrist = wrist
-        # Per contact segment: the strongest contact with the object (found,
-        # force in the contact frame, position in the world) and the signed
-        # segment-object distance for the slip detector. Their geom2 follows
-        # the prop when it changes.
-        self._contact_sensors, self._distance_sensors = [], []
-        for i, geom in enumerate(self._hand.contact_geoms):
-            sensors = arena.mjcf_model.sensor
-            self._contact_sensors.append(
-                sensors.add(
-                    "contact",
-                    name=f"contact_{i}",
-                    geom1=geom,
-                    geom2=self._prop.geom,
-                    num=1,
-                    data="found force pos",
-                    reduce="maxforce",
-                )
-            )
-            self._distance_sensors.append(
-                sensors.add(
-                    "distance",
-                    name=f"distance_{i}",
-                    geom1=geom,
-                    geom2=self._prop.geom,
-                    cutoff=_DISTANCE_CUTOFF,
-                )
-            )
+        # Per contact segment: the strongest contact with the object and the
+        # signed segment-object distance (the slip detector's input).
+        self._contacts = SegmentContacts(
+            arena.mjcf_model, self._hand.contact_geoms, self._prop.geom
+        )
         physics_defaults.configure(arena.mjcf_model, physics_params)
         self.set_timesteps(
-            control_timestep=control_timestep, physics_timestep=physics_params.timestep
+            control_timestep=config.control_timestep, physics_timestep=physics_params.timestep
         )
-        self._observation_settings = obs_presets.resolve(observation_settings)
-        if slip_horizon < 2:
-            raise ValueError(f"slip_horizon must be at least 2 steps, got {slip_horizon}")
-        self._slip_horizon = int(slip_horizon)
-        self._slip_detector = slip_detector
+        self._observation_settings = config.observations
+        self._slip_horizon = config.slip_horizon
+        self._slip_detector = config.slip_detector
         self._predictor: SlipPredictor | None = None
 
         self._initial_rel_pos = np.zeros(3)
@@ -370,8 +266,8 @@ class GraspStability(composer.Task):
         }
         for obs in self._task_observables.values():
             obs.enabled = False
-            obs.update_interval = round(n_sub)  # once per control step, at its end
-        options = obs_presets.make_options(self._observation_settings, round(n_sub))
+            obs.update_interval = n_sub  # once per control step, at its end
+        options = obs_presets.make_options(self._observation_settings, n_sub)
         for hand in self._hands.values():
             # Observation keys are "<hand model name>/<observable>"; an
             # unattached hand's own keys carry no prefix yet.
@@ -387,6 +283,11 @@ class GraspStability(composer.Task):
     @property
     def root_entity(self) -> GraspArena:
         return self._arena
+
+    @property
+    def config(self) -> TaskConfig:
+        """The task's options."""
+        return self._config
 
     @property
     def hand(self) -> CapsuleHand:
@@ -469,25 +370,15 @@ class GraspStability(composer.Task):
         # Object position in the wrist frame (m).
         return _relative_pose(physics, self._hand.root_body, self._prop.body)[0]
 
-    def _contact_readings(self, physics: mjcf.Physics) -> np.ndarray:
-        # (15, 7): found, force (contact frame, normal first), position (world);
-        # computed by MuJoCo's contact sensors in the step's constraint stage.
-        return np.asarray(physics.bind(self._contact_sensors).sensordata).reshape(-1, 7)
-
     def _contact_positions(self, physics: mjcf.Physics) -> np.ndarray:
-        readings = self._contact_readings(physics)
-        bodies = physics.bind([g.parent for g in self._hand.contact_geoms])
-        rot = bodies.xmat.reshape(-1, 3, 3)
-        local = np.einsum("nji,nj->ni", rot, readings[:, 4:7] - bodies.xpos)
-        return np.where(readings[:, :1] > 0, local, 0.0)
+        return self._contacts.positions(physics)
 
     def _contact_normal_forces(self, physics: mjcf.Physics) -> np.ndarray:
-        readings = self._contact_readings(physics)
-        return np.where(readings[:, 0] > 0, readings[:, 1], 0.0)
+        return self._contacts.normal_forces(physics)
 
     def _slip_prediction(self, physics: mjcf.Physics) -> np.ndarray:
         if self._predictor is None:
-            return np.ones(len(self._distance_sensors))
+            return np.ones(len(self._contacts))
         positions, quaternions = self._wrist.future(self._slip_horizon)
         return self._predictor.predict(
             physics.data.ptr,
@@ -558,15 +449,12 @@ class GraspStability(composer.Task):
             self._arena.add_free_entity(hand)
             self._wrist.weld_to(hand.root_body)
             self._hand = hand
-            for i, geom in enumerate(hand.contact_geoms):
-                self._contact_sensors[i].geom1 = geom
-                self._distance_sensors[i].geom1 = geom
+            self._contacts.retarget(segment_geoms=hand.contact_geoms)
         if prop is not self._prop:
             self._prop.detach()
             self._arena.add_free_entity(prop)
             self._prop = prop
-            for sensor in (*self._contact_sensors, *self._distance_sensors):
-                sensor.geom2 = prop.geom
+            self._contacts.retarget(object_geom=prop.geom)
         self._episode = episode
 
     @property
@@ -590,7 +478,7 @@ class GraspStability(composer.Task):
         self._force_cache = (float("nan"), 0.0)
         self._predictor = SlipPredictor(
             physics.model.ptr,
-            np.array([physics.bind(s).element_id for s in self._distance_sensors]),
+            self._contacts.distance_sensor_ids(physics),
             horizon=self._slip_horizon,
             config=self._slip_detector,
         )

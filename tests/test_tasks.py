@@ -1,4 +1,4 @@
-"""GraspStability's surface (issue 6): action modes, divergence, metrics, clients.
+"""GraspStability's surface: action modes, divergence, metrics, clients.
 
 Every registered task passes dm_env's conformance mixin and runs under acme's
 EnvironmentLoop; the residual zero action is the constant-force baseline.
@@ -6,13 +6,13 @@ EnvironmentLoop; the residual zero action is the constant-force baseline.
 
 import unittest
 
+import acme
 import dm_env
 import numpy as np
 import pytest
 from dm_env import test_utils
 
 from grab_suite import suite
-from grab_suite._acme import acme
 from grab_suite.analysis.baseline import run_baseline
 from grab_suite.data import load_episodes
 from grab_suite.transfer import is_usable

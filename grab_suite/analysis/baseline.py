@@ -28,6 +28,7 @@ import numpy as np
 from scipy import stats
 from tqdm import tqdm
 
+from grab_suite import fileio
 from grab_suite.data import Episode, load_episodes
 from grab_suite.transfer import DEFAULT_OVERGRIP, is_usable
 
@@ -306,19 +307,11 @@ def _plots(records: Sequence[BaselineRecord], sweep: dict[float, dict], out: str
 
 
 def _save(fig, out: str, name: str) -> str:
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    path = os.path.join(out, name)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return os.fspath(fileio.write_figure(os.path.join(out, name), fig))
 
 
 def write_baseline_report(records: Sequence[BaselineRecord], out: str | os.PathLike[str]) -> str:
     """Writes baseline.json, report.md and the figures into ``out``; returns report.md's path."""
-    from grab_suite.experiment import write_json_atomic
-
     out = os.fspath(out)
     os.makedirs(out, exist_ok=True)
     scales = sorted({r.overgrip for r in records})
@@ -333,7 +326,7 @@ def write_baseline_report(records: Sequence[BaselineRecord], out: str | os.PathL
     summary["sweep"] = {f"{s:g}": v for s, v in sweep.items()}
     table = correlation_table(main)
     sources = sorted({r.source for r in main})
-    write_json_atomic(
+    fileio.write_json(
         os.path.join(out, "baseline.json"),
         {
             "summary": summary,
@@ -401,8 +394,5 @@ def write_baseline_report(records: Sequence[BaselineRecord], out: str | os.PathL
             )
     lines += [""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figures] + [""]
     path = os.path.join(out, "report.md")
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write("\n".join(lines))
-    os.replace(tmp, path)
+    fileio.write_text(path, "\n".join(lines))
     return path

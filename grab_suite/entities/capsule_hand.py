@@ -42,7 +42,7 @@ __all__ = [
     "joint_specs",
 ]
 
-# Joints of each finger, proximal to distal (issue 2: fingers MCP abduction,
+# Joints of each finger, proximal to distal (fingers: MCP abduction,
 # MCP flexion, PIP, DIP; thumb CMC x2, MCP, IP).
 _FINGER_JOINTS = ("mcp_abd", "mcp_flex", "pip", "dip")
 _THUMB_JOINTS = ("cmc_abd", "cmc_flex", "mcp", "ip")
@@ -328,7 +328,7 @@ class CapsuleHand(composer.Entity):
     def _build_observables(self) -> CapsuleHandObservables:
         return CapsuleHandObservables(self)
 
-    # -- Read-only MJCF handles (STYLE.md lesson 2) --------------------------
+    # -- Read-only MJCF handles ----------------------------------------------
 
     @property
     def mjcf_model(self) -> mjcf.RootElement:

@@ -1,12 +1,12 @@
-"""`PPOBuilder`: the one place that turns a `PPOConfig` into the agent's parts."""
+"""`PPOBuilder`: turns a `PPOConfig` into the agent's networks, learner, actor and collector."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 
+import acme
 import dm_env
 
-from grab_suite._acme import acme
 from grab_suite.agents.ppo.acting import Batch, LocalCollector, PPOActor, derive_seed
 from grab_suite.agents.ppo.config import PPOConfig
 from grab_suite.agents.ppo.learning import PPOLearner
