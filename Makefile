@@ -13,14 +13,11 @@ SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 ffmpeg
 
 .PHONY: run test lint format bench system-deps clean
 
-# dm-acme 0.4.0 pins dm-launchpad, which has no build for this Python; acme's
-# core does not need it (grab_suite/_acme.py), so acme is installed without its pins.
 $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
 	$(PY) -m pip install --quiet -e '.[test,grab,ray]'
-	$(PY) -m pip install --quiet --no-deps dm-acme==0.4.0
 	touch $@
 
 system-deps:
