@@ -185,3 +185,150 @@ def test_directory_errors(tmp_path):
         load_episodes(tmp_path)
     with pytest.raises(ValueError, match="duplicate"):
         write_episode_dir(tmp_path, [make_episode(0), make_episode(0)])
+
+
+def _small_dir(path, n=5):
+    """A directory of n cube_small lift episodes (one test split) and its manifest dict."""
+    write_episode_dir(path, [make_episode(i, "cube_small") for i in range(n)])
+    return json.loads((path / "manifest.json").read_text())
+
+
+def _write_manifest(path, manifest):
+    (path / "manifest.json").write_text(json.dumps(manifest))
+
+
+@pytest.mark.parametrize(
+    "key,value", [("object_name", "sphere_large"), ("intent", "pass"), ("split", None)]
+)
+def test_manifest_must_agree_with_episodes(tmp_path, key, value):
+    manifest = _small_dir(tmp_path)
+    entry = manifest["episodes"][2]
+    if value is None:  # the split the id does not give
+        value = {"train": "test", "test": "train"}[entry["split"]]
+    entry[key] = value
+    _write_manifest(tmp_path, manifest)
+    with pytest.raises(EpisodeFormatError, match=rf"episodes\[2\].*{entry['id']}.*'{key}'"):
+        load_episodes(tmp_path)
+    # A filter on the manifest's claim neither hides nor admits the episode.
+    filters = {"object_name": "objects", "intent": "intents", "split": "split"}
+    claim = value if key == "split" else [value]
+    with pytest.raises(EpisodeFormatError, match=entry["id"]):
+        load_episodes(tmp_path, **{filters[key]: claim})
+
+
+def test_split_is_recomputed_from_ids(tmp_path):
+    episodes = [make_episode(i, "cube_small") for i in range(10)]
+    manifest = _small_dir(tmp_path, 10)
+    expected = assign_splits((e.id, e.object_name) for e in episodes)
+    test = {e.id for e in load_episodes(tmp_path, "test")}
+    assert test == {i for i, s in expected.items() if s == "test"} and len(test) == 2
+    assert {e["id"] for e in manifest["episodes"] if e["split"] == "test"} == test
+
+
+def _outside_episode(tmp_path):
+    """A valid episode file outside the episode directory, with entry 0's id."""
+    outside = tmp_path / "outside.npz"
+    save_episode(outside, make_episode(0, "cube_small"))
+    return outside
+
+
+@pytest.mark.parametrize("how", ["dotdot", "absolute", "symlink"])
+def test_manifest_file_must_stay_inside_directory(tmp_path, how):
+    folder = tmp_path / "set"
+    folder.mkdir()
+    manifest = _small_dir(folder)
+    outside = _outside_episode(tmp_path)
+    entry = manifest["episodes"][0]
+    if how == "dotdot":
+        entry["file"] = "../outside.npz"
+    elif how == "absolute":
+        entry["file"] = str(outside)
+    else:
+        link = folder / entry["file"]
+        link.unlink()
+        link.symlink_to(outside)
+    _write_manifest(folder, manifest)
+    with pytest.raises(EpisodeFormatError, match=rf"episodes\[0\].*{entry['id']}.*'file'.*outside"):
+        load_episodes(folder)
+
+
+def test_symlink_inside_directory_is_allowed(tmp_path):
+    manifest = _small_dir(tmp_path)
+    entry = manifest["episodes"][0]
+    target = tmp_path / "store" / "kept.npz"
+    target.parent.mkdir()
+    (tmp_path / entry["file"]).rename(target)
+    (tmp_path / entry["file"]).symlink_to(target)
+    assert len(load_episodes(tmp_path)) == 5
+
+
+@pytest.mark.parametrize("same", ["entry", "file"])
+def test_duplicate_entries_are_refused(tmp_path, same):
+    manifest = _small_dir(tmp_path)
+    copy = dict(manifest["episodes"][1])
+    if same == "file":  # another id listing the same file
+        copy["id"] = "synthetic_s9_cube_small_lift_99"
+        copy["file"] = copy["file"].replace("episodes/", "episodes/./")
+    manifest["episodes"].append(copy)
+    _write_manifest(tmp_path, manifest)
+    with pytest.raises(EpisodeFormatError, match=r"episodes\[5\].*episodes\[1\]"):
+        load_episodes(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda m: None,
+        lambda m: [m],
+        lambda m: m | {"episodes": None},
+        lambda m: m | {"episodes": {"0": m["episodes"][0]}},
+        lambda m: m | {"episodes": [7, *m["episodes"][1:]]},
+        lambda m: m | {"episodes": [None, *m["episodes"][1:]]},
+        lambda m: m | {"episodes": [[m["episodes"][0]], *m["episodes"][1:]]},
+        lambda m: m | {"episodes": [{"id": "x"}, *m["episodes"][1:]]},
+        lambda m: m | {"episodes": [m["episodes"][0] | {"file": 3}, *m["episodes"][1:]]},
+        lambda m: m | {"episodes": [m["episodes"][0] | {"id": ["a"]}, *m["episodes"][1:]]},
+        lambda m: m | {"report": []},
+    ],
+    ids=[
+        "null",
+        "list",
+        "episodes-null",
+        "episodes-dict",
+        "int-entry",
+        "null-entry",
+        "list-entry",
+        "missing-keys",
+        "int-file",
+        "list-id",
+        "report-list",
+    ],
+)
+def test_manifest_of_wrong_shape(tmp_path, edit):
+    manifest = _small_dir(tmp_path)
+    _write_manifest(tmp_path, edit(manifest))
+    with pytest.raises(EpisodeFormatError, match="manifest.json"):
+        load_episodes(tmp_path)
+
+
+def test_written_files_get_usual_permissions(tmp_path):
+    umask = os.umask(0o022)
+    os.umask(umask)
+    _small_dir(tmp_path, 1)
+    (episode,) = (tmp_path / "episodes").iterdir()
+    for path in (episode, tmp_path / "manifest.json"):
+        assert path.stat().st_mode & 0o777 == 0o666 & ~umask, path
+
+
+def test_embedded_set_loads():
+    cubes = load_episodes(ep_mod.embedded_episodes_dir(), objects=["cube_small"])
+    assert cubes and {e.object_name for e in cubes} == {"cube_small"}
+    assert {e.source for e in cubes} == {"synthetic"}
+
+
+@pytest.mark.parametrize("bad_id", ["../../escaped", "a/b", ".."])
+def test_ids_that_are_not_file_names_are_not_written(tmp_path, bad_id):
+    folder = tmp_path / "a" / "set"
+    with pytest.raises(EpisodeFormatError, match=rf"key 'id'.*{bad_id}"):
+        write_episode_dir(folder, [make_episode(0), make_episode(1, id=bad_id)])
+    assert not list(tmp_path.rglob("*.npz")) and not list(tmp_path.rglob("manifest.json"))

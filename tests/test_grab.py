@@ -311,3 +311,13 @@ def test_unreadable_member_names_file_and_member(tmp_path):
     _rewrite_sequence(path, gender=b"\x93NUMPY\x01\x00garbage")
     with pytest.raises(grab.GrabSequenceError, match=r"cubemedium_lift\.npz.*'gender'"):
         grab.read_sequence(path)
+
+
+def test_subject_id_cannot_steer_the_output_path(tmp_path, mano_file):
+    grab_dir = tmp_path / "GRAB"
+    path, *_ = _write_sequence(grab_dir)
+    _rewrite_sequence(path, sbj_id=np.array("x/../../../escaped", dtype=object))
+    report = grab.convert_grab(grab_dir, mano_file, tmp_path / "out", progress=False)
+    (skipped,) = report["skipped"]
+    assert "'sbj_id'" in skipped["reason"] and str(path) in skipped["reason"]
+    assert not list(tmp_path.glob("escaped*"))

@@ -3,13 +3,16 @@
 An episode is one grasp segment of a GRAB sequence (or a synthetic one): the
 subject's hand skeleton, the initial finger angles, the object's pose in the
 wrist frame at the initial frame, the raw wrist trajectory, and the fingers
-expected in contact. The transfer pipeline (issue 4) adds the corrected
-finger angles and the initial joint forces.
+expected in contact. The transfer stage (``grab_suite.transfer``) adds the
+corrected finger angles and the initial joint forces.
 
 On disk an episode is one ``.npz`` file (plain arrays only, read with
 ``allow_pickle=False``), and a directory of episodes has a ``manifest.json``
-listing them. Every write goes to a temporary file that is then renamed, so
-an interrupted run never leaves a half-written episode or manifest.
+listing them. Every write goes through :mod:`grab_suite.fileio` (a temporary
+file, then a rename), so an interrupted run never leaves a half-written
+episode or manifest. The manifest is an index, not an authority: each entry's
+file must lie inside the directory, and its id, object, intent and split must
+agree with the episode file and with :func:`assign_splits`.
 """
 
 from __future__ import annotations
@@ -18,7 +21,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 import zipfile
 from collections.abc import Iterable, Mapping, Sequence
 from importlib import resources
@@ -27,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from grab_suite.entities import FINGERS, PROP_SIZES, HandSkeleton
+from grab_suite.fileio import write_npz, write_text
 
 __all__ = [
     "EPISODES_ENV_VAR",
@@ -40,6 +43,7 @@ __all__ = [
     "EpisodeFormatError",
     "assign_splits",
     "embedded_episodes_dir",
+    "is_file_name",
     "load_episode",
     "load_episodes",
     "read_manifest",
@@ -87,7 +91,7 @@ class Episode:
       wrist_quat: (T, 4) raw wrist orientations in the world (w, x, y, z).
       fingers_in_contact: (5,) bool, fingers expected in contact, in ``FINGERS`` order.
       fit_error_mm: RMS keypoint error of the retargeting fit (mm).
-      corrected_qpos: (20,) finger angles after pose adaptation (issue 4), or None.
+      corrected_qpos: (20,) finger angles after pose adaptation, or None.
       initial_joint_forces: (20,) joint torques after force balancing (N*m), or None.
       transfer_key: Hash of the transfer parameters that produced the two
         fields above, or "".
@@ -273,38 +277,45 @@ def _to_arrays(ep: Episode) -> dict[str, np.ndarray]:
     return out
 
 
-def _atomic_write(path: str, write: Any, suffix: str) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=suffix)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_episode(path: str | os.PathLike[str], episode: Episode) -> None:
     """Writes ``episode`` to ``path`` (.npz) atomically."""
-    arrays = _to_arrays(episode)
-    _atomic_write(os.fspath(path), lambda f: np.savez_compressed(f, **arrays), ".npz")
+    write_npz(path, _to_arrays(episode))
+
+
+def _read_arrays(path: str, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """The arrays of an episode file (only ``keys`` when given, if present), never unpickled."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"episode file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            wanted = data.files if keys is None else [k for k in keys if k in data.files]
+            return {k: data[k] for k in wanted}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise EpisodeFormatError(f"{path}: not a readable episode file: {e}") from e
+
+
+# Fields a manifest entry states about its episode, checked against the file.
+_IDENTITY = ("id", "object_name", "intent")
+
+
+def _read_identity(path: str) -> dict[str, str]:
+    """The id, object and intent an episode file holds, without reading the rest."""
+    arrays = _read_arrays(path, _IDENTITY)
+    identity = {}
+    for key in _IDENTITY:
+        if key not in arrays:
+            raise _fail(path, key, "is missing")
+        value = arrays[key]
+        if value.shape != () or value.dtype.kind != "U":
+            raise _fail(path, key, f"must be a string, got {value.dtype} of shape {value.shape}")
+        identity[key] = str(value)
+    return identity
 
 
 def load_episode(path: str | os.PathLike[str]) -> Episode:
     """Reads and validates one episode file; errors name the file and the key."""
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"episode file not found: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        raise EpisodeFormatError(f"{path}: not a readable episode file: {e}") from e
+    arrays = _read_arrays(path)
     required = [
         "format_version",
         *_STR_FIELDS,
@@ -400,6 +411,11 @@ def _manifest_entry(ep: Episode, file: str, split: str) -> dict[str, Any]:
     }
 
 
+def is_file_name(name: str) -> bool:
+    """Whether ``name`` is one plain file name: not empty, ``.`` or ``..``, no separator."""
+    return name not in ("", ".", "..") and not any(c in name for c in "/\\\0")
+
+
 def write_episode_dir(
     directory: str | os.PathLike[str],
     episodes: Sequence[Episode],
@@ -408,10 +424,19 @@ def write_episode_dir(
 ) -> str:
     """Writes episodes and then their manifest into ``directory``; returns the manifest path.
 
-    Each episode goes to ``episodes/<id>.npz``. The manifest is written last
-    and atomically, so a reader never sees a manifest naming missing files.
+    Each episode goes to ``episodes/<id>.npz``, so ids must be plain file
+    names (:func:`is_file_name`). The manifest is written last and
+    atomically, so a reader never sees a manifest naming missing files.
     """
     directory = os.fspath(directory)
+    for ep in episodes:
+        if not is_file_name(ep.id):
+            raise _fail(
+                f"episode {ep.id!r}",
+                "id",
+                f"{ep.id!r} cannot name the file episodes/<id>.npz (it is empty, '.' or "
+                "'..', or has a path separator); give the episode an id without one",
+            )
     ids = [ep.id for ep in episodes]
     duplicates = sorted({i for i in ids if ids.count(i) > 1})
     if duplicates:
@@ -431,14 +456,84 @@ def write_episode_dir(
         "report": dict(report or {}),
     }
     path = os.path.join(directory, MANIFEST)
-    text = json.dumps(manifest, indent=1, sort_keys=True).encode()
-    _atomic_write(path, lambda f: f.write(text), ".json")
+    write_text(path, json.dumps(manifest, indent=1, sort_keys=True))
     return path
 
 
+# Keys every manifest entry has; all are non-empty strings.
+_ENTRY_KEYS = ("id", "file", "object_name", "intent", "split")
+
+
+def _entry_where(path: str, index: int, entry: Any) -> str:
+    """How errors name a manifest entry: the manifest, the entry's index and its id."""
+    entry_id = entry.get("id") if isinstance(entry, dict) else None
+    named = f" (id {entry_id!r})" if isinstance(entry_id, str) else ""
+    return f"{path}: episodes[{index}]{named}"
+
+
+def _entry_file(directory: str, entry: Mapping[str, Any], where: str) -> str:
+    """The real path of an entry's file, refused unless it lies inside ``directory``."""
+    file = entry["file"]
+    fix = "list a path relative to the episode directory, to a file inside it"
+    if os.path.isabs(file):
+        raise _fail(where, "file", f"{file!r} is an absolute path, outside {directory}; {fix}")
+    try:
+        root = os.path.realpath(directory)
+        target = os.path.realpath(os.path.join(root, file))
+    except (OSError, ValueError) as e:
+        raise _fail(where, "file", f"{file!r} is not a usable path ({e}); {fix}") from e
+    if os.path.commonpath([root, target]) != root:
+        raise _fail(where, "file", f"{file!r} resolves to {target}, outside {directory}; {fix}")
+    return target
+
+
+def _check_entries(path: str, directory: str, entries: Any) -> None:
+    """Checks each entry's keys and file, and that no episode or file is listed twice."""
+    if not isinstance(entries, list):
+        raise _fail(path, "episodes", f"must be a list of entries, got {type(entries).__name__}")
+    first_of_id: dict[str, int] = {}
+    first_of_file: dict[str, int] = {}
+    for i, entry in enumerate(entries):
+        where = _entry_where(path, i, entry)
+        if not isinstance(entry, dict):
+            raise EpisodeFormatError(
+                f"{where}: must be an object with keys {', '.join(_ENTRY_KEYS)}, "
+                f"got {type(entry).__name__}"
+            )
+        for key in _ENTRY_KEYS:
+            if key not in entry:
+                raise _fail(where, key, "is missing")
+            if not isinstance(entry[key], str) or not entry[key]:
+                raise _fail(where, key, f"must be a non-empty string, got {entry[key]!r}")
+        if entry["split"] not in ("train", "test"):
+            raise _fail(where, "split", f"is {entry['split']!r}; valid: train, test")
+        j = first_of_id.setdefault(entry["id"], i)
+        if j != i:
+            raise EpisodeFormatError(
+                f"{where}: lists id {entry['id']!r} again (first at episodes[{j}]); "
+                "list each episode once"
+            )
+        target = _entry_file(directory, entry, where)
+        j = first_of_file.setdefault(target, i)
+        if j != i:
+            raise _fail(
+                where,
+                "file",
+                f"{entry['file']!r} is also the file of episodes[{j}]; list each file once",
+            )
+
+
 def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
-    """Reads and checks ``directory/manifest.json``."""
-    path = os.path.join(os.fspath(directory), MANIFEST)
+    """Reads ``directory/manifest.json`` and checks its shape.
+
+    Raises:
+      FileNotFoundError: There is no manifest; the message says how to make one.
+      EpisodeFormatError: The manifest is not JSON or has the wrong shape, or
+        an entry lacks a key, lists a file outside ``directory`` or repeats an
+        id or a file; the message names the manifest, the entry and the key.
+    """
+    directory = os.fspath(directory)
+    path = os.path.join(directory, MANIFEST)
     if not os.path.isfile(path):
         raise FileNotFoundError(
             f"no episode manifest at {path}; convert GRAB with `grab-suite convert` or "
@@ -449,6 +544,11 @@ def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
             manifest = json.load(f)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise EpisodeFormatError(f"{path}: not valid JSON: {e}") from e
+    if not isinstance(manifest, dict):
+        raise EpisodeFormatError(
+            f"{path}: must be a JSON object with keys 'format_version' and 'episodes', "
+            f"got {type(manifest).__name__}; rewrite it with write_episode_dir"
+        )
     for key in ("format_version", "episodes"):
         if key not in manifest:
             raise _fail(path, key, "is missing")
@@ -458,10 +558,9 @@ def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
             "format_version",
             f"is {manifest['format_version']}; this grab_suite reads {FORMAT_VERSION}",
         )
-    for i, entry in enumerate(manifest["episodes"]):
-        for key in ("id", "file", "object_name", "intent", "split"):
-            if key not in entry:
-                raise _fail(path, f"episodes[{i}].{key}", "is missing")
+    if not isinstance(manifest.get("report", {}), dict):
+        raise _fail(path, "report", f"must be an object, got {type(manifest['report']).__name__}")
+    _check_entries(path, directory, manifest["episodes"])
     return manifest
 
 
@@ -481,14 +580,20 @@ def load_episodes(
     Args:
       source: A directory with a ``manifest.json``; if None, the directory in
         ``$GRAB_SUITE_EPISODES`` or else the embedded synthetic set.
-      split: ``"all"``, ``"train"`` or ``"test"``. The split is computed over
-        the whole directory before filtering, so filters never move an
-        episode between splits.
+      split: ``"all"``, ``"train"`` or ``"test"``. The split is computed from
+        the ids over the whole directory (:func:`assign_splits`) before
+        filtering, so filters never move an episode between splits.
       objects: Keep only these object names.
       intents: Keep only these intents.
 
     Returns:
       The episodes, sorted by id.
+
+    Raises:
+      FileNotFoundError: No manifest, or an entry's file is missing.
+      EpisodeFormatError: The manifest is malformed (see :func:`read_manifest`),
+        an entry's id, object or intent disagrees with its file, or its split
+        with its id; the message names the entry and the key.
     """
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; valid: {', '.join(SPLITS)}")
@@ -502,19 +607,46 @@ def load_episodes(
         source = os.environ.get(EPISODES_ENV_VAR) or embedded_episodes_dir()
     directory = os.fspath(source)
     manifest = read_manifest(directory)
+    path = os.path.join(directory, MANIFEST)
+    entries = manifest["episodes"]
+    # The files, not the manifest, say what each episode is. Entries the
+    # manifest puts in the selection are loaded, the others only have their
+    # identity read; either way the manifest's claims must agree with the file.
     episodes = []
-    for entry in sorted(manifest["episodes"], key=lambda e: e["id"]):
-        if split != "all" and entry["split"] != split:
-            continue
-        if objects is not None and entry["object_name"] not in objects:
-            continue
-        if intents is not None and entry["intent"] not in intents:
-            continue
-        episode = load_episode(os.path.join(directory, entry["file"]))
-        if episode.id != entry["id"]:
-            raise EpisodeFormatError(
-                f"{os.path.join(directory, entry['file'])}: key 'id': is {episode.id!r} but the "
-                f"manifest lists {entry['id']!r}"
+    for i, entry in enumerate(entries):
+        where = _entry_where(path, i, entry)
+        file = os.path.join(directory, entry["file"])
+        wanted = (
+            (split == "all" or entry["split"] == split)
+            and (objects is None or entry["object_name"] in objects)
+            and (intents is None or entry["intent"] in intents)
+        )
+        try:
+            if wanted:
+                episode = load_episode(file)
+                identity = {key: getattr(episode, key) for key in _IDENTITY}
+                episodes.append(episode)
+            else:
+                identity = _read_identity(file)
+        except FileNotFoundError as e:
+            raise FileNotFoundError(f"{where}: {e}") from e
+        for key, value in identity.items():
+            if entry[key] != value:
+                raise _fail(
+                    where,
+                    key,
+                    f"the manifest lists {entry[key]!r} but {file} holds {value!r}; "
+                    "rewrite the manifest with write_episode_dir",
+                )
+    # With every entry's id and object confirmed, the split follows from them.
+    splits = assign_splits((entry["id"], entry["object_name"]) for entry in entries)
+    for i, entry in enumerate(entries):
+        if entry["split"] != splits[entry["id"]]:
+            raise _fail(
+                _entry_where(path, i, entry),
+                "split",
+                f"the manifest lists {entry['split']!r} but the id puts the episode in "
+                f"{splits[entry['id']]!r} (splits follow from the ids, see assign_splits); "
+                "rewrite the manifest with write_episode_dir",
             )
-        episodes.append(episode)
-    return episodes
+    return sorted(episodes, key=lambda episode: episode.id)

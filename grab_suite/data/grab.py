@@ -43,7 +43,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from grab_suite.data._pickle import RefusedGlobalError, RestrictedUnpickler
-from grab_suite.data.episode import INTENTS, Episode, write_episode_dir
+from grab_suite.data.episode import INTENTS, Episode, is_file_name, write_episode_dir
 from grab_suite.data.mano import ManoModel, load_mano, mano_forward
 from grab_suite.data.retarget import fit_joint_angles, wrist_frame
 from grab_suite.data.trajectory import WristTrajectory
@@ -238,6 +238,13 @@ def read_sequence(path: str | os.PathLike[str], grab_dir: str | None = None) -> 
     def resolve(p):
         return p if os.path.isabs(p) else os.path.join(grab_dir, p)
 
+    subject = str(_get(data, "sbj_id", path))
+    if not is_file_name(subject):
+        # The subject names the episode, and the episode its output file.
+        raise GrabSequenceError(
+            f"{path}: key 'sbj_id' is {subject!r}, which is not a subject id "
+            "(GRAB's are s1 to s10; it must not be empty or hold a path separator)"
+        )
     contact = np.asarray(_get(data, "contact.body", path))
     if contact.ndim != 2 or contact.shape[0] != n:
         raise GrabSequenceError(
@@ -245,7 +252,7 @@ def read_sequence(path: str | os.PathLike[str], grab_dir: str | None = None) -> 
         )
     return GrabSequence(
         path=path,
-        subject=str(_get(data, "sbj_id", path)),
+        subject=subject,
         gender=str(_get(data, "gender", path)),
         object_name=str(_get(data, "obj_name", path)),
         intent=str(_get(data, "motion_intent", path)),
