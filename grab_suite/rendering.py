@@ -44,21 +44,25 @@ control rate (100 Hz for the suite's 10 ms control step) and an episode of
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import pathlib
-import uuid
+import subprocess
+import tempfile
 from collections.abc import Callable, Mapping, Sequence
+from fractions import Fraction
 
 import dm_env
-import imageio.v2 as imageio
 import imageio.v3 as iio
+import imageio_ffmpeg
 import mujoco
 import numpy as np
 from dm_control import composer
 from dm_control.mujoco import engine, wrapper
 from PIL import Image, ImageDraw, ImageFont
 
+from grab_suite.fileio import atomic_path
 from grab_suite.tasks import hand_object_normal_force, solve_constraint_forces
 
 __all__ = [
@@ -72,6 +76,7 @@ __all__ = [
     "SLIP_RGB",
     "VIDEO_SUFFIXES",
     "Policy",
+    "VideoWriteError",
     "baseline_policy",
     "check_video_path",
     "expected_frames",
@@ -107,16 +112,21 @@ SLIP_EMISSION = 0.6
 # a finger and the far side of the object, and show through it.
 OBJECT_ALPHA = 0.5
 
-# Container -> (imageio plugin, codec). H.264 (libx264, the ffmpeg binary of
-# imageio-ffmpeg) plays everywhere; GIF goes through Pillow, which stores a
+# Container -> (writer, codec). H.264 (libx264, run through the ffmpeg binary
+# of imageio-ffmpeg) plays everywhere; GIF goes through Pillow, which stores a
 # frame's duration in whole centiseconds.
 _WRITERS: Mapping[str, tuple[str, str | None]] = {
-    ".mp4": ("FFMPEG", "libx264"),
-    ".mkv": ("FFMPEG", "libx264"),
-    ".mov": ("FFMPEG", "libx264"),
+    ".mp4": ("ffmpeg", "libx264"),
+    ".mkv": ("ffmpeg", "libx264"),
+    ".mov": ("ffmpeg", "libx264"),
     ".gif": ("pillow", None),
 }
 VIDEO_SUFFIXES: tuple[str, ...] = tuple(_WRITERS)
+# H.264 constant rate factor (0-51, lower is better): 25 is what imageio's
+# default quality (5 of 10) gives, visually clean at a few hundred kB/min.
+_H264_CRF = 25
+# Characters of ffmpeg's error output quoted in an error message.
+_STDERR_TAIL = 2000
 
 # Overlay text: line height as a fraction of the frame height (13 px at
 # 360), never below 10 px; the box behind it keeps 40% of the brightness.
@@ -391,18 +401,124 @@ def check_video_path(path: str | os.PathLike[str]) -> pathlib.Path:
     return path
 
 
+class VideoWriteError(OSError):
+    """A video could not be written; the message names the target file."""
+
+
+def _write_error(path: pathlib.Path, what: str, detail: bytes = b"") -> VideoWriteError:
+    """The error for ``path``, with the encoder's output if any."""
+    tail = detail.decode(errors="replace").strip()[-_STDERR_TAIL:]
+    detail_text = f"\nThe encoder said:\n{tail}" if tail else ""
+    return VideoWriteError(
+        f"cannot write the video {path}: {what}; the previous file there, if any, is "
+        f"unchanged. Check the free space and permissions of {path.parent}.{detail_text}"
+    )
+
+
+def _encode_ffmpeg(
+    frames: Sequence[np.ndarray],
+    temporary: pathlib.Path,
+    fps: float,
+    codec: str,
+    path: pathlib.Path,
+) -> None:
+    """Pipes raw RGB frames through ffmpeg into ``temporary``; an error naming ``path`` if it fails.
+
+    ffmpeg is run here rather than through imageio's writer, which ignores
+    ffmpeg's exit status: a full disk would pass as a finished video.
+    """
+    height, width = np.shape(frames[0])[:2]
+    rate = Fraction(fps).limit_denominator()  # 30000/1001 stays exact
+    command = [
+        imageio_ffmpeg.get_ffmpeg_exe(),
+        "-y",
+        "-loglevel",
+        "error",
+        "-f",
+        "rawvideo",
+        "-pix_fmt",
+        "rgb24",
+        "-s",
+        f"{width}x{height}",
+        "-r",
+        str(rate),
+        "-i",
+        "-",
+        "-an",
+        "-vcodec",
+        codec,
+        "-pix_fmt",
+        "yuv420p",  # 4:2:0, which every player decodes
+        "-crf",
+        str(_H264_CRF),
+        # 4:2:0 needs even sides: pad an odd one by a black pixel.
+        "-vf",
+        "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+        str(temporary),
+    ]
+    # stderr goes to a file: a pipe left unread could fill and stall ffmpeg.
+    with tempfile.TemporaryFile() as stderr:
+        process = subprocess.Popen(
+            command, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=stderr
+        )
+        assert process.stdin is not None
+        try:
+            try:
+                for frame in frames:
+                    process.stdin.write(np.ascontiguousarray(frame).tobytes())
+            except BrokenPipeError:
+                pass  # ffmpeg quit early; its exit status and output say why
+            finally:
+                with contextlib.suppress(BrokenPipeError):
+                    process.stdin.close()
+            status = process.wait()
+        except BaseException:  # interrupted: leave no ffmpeg behind
+            process.kill()
+            process.wait()
+            raise
+        stderr.seek(0)
+        output = stderr.read()
+    if status != 0:
+        raise _write_error(path, f"ffmpeg exited with status {status}", output)
+
+
+def _check_written(temporary: pathlib.Path, n_frames: int, path: pathlib.Path, kind: str) -> None:
+    """Reads the written file back: it must decode, with ``n_frames`` frames for ffmpeg."""
+    if temporary.stat().st_size == 0:
+        raise _write_error(path, "the encoder wrote an empty file")
+    if kind == "ffmpeg":
+        try:
+            decoded, _ = imageio_ffmpeg.count_frames_and_secs(temporary)
+        except (RuntimeError, ValueError, OSError) as e:
+            raise _write_error(path, "the written file does not decode", str(e).encode()) from e
+        if decoded != n_frames:
+            raise _write_error(path, f"the written file holds {decoded} of {n_frames} frames")
+        return
+    # Pillow merges identical consecutive GIF frames, so only readability is checked.
+    try:
+        with Image.open(temporary) as image:
+            for index in range(getattr(image, "n_frames", 1)):
+                image.seek(index)
+                image.load()
+    except (OSError, ValueError, EOFError) as e:
+        raise _write_error(path, "the written GIF does not read back", str(e).encode()) from e
+
+
 def write_video(
     frames: Sequence[np.ndarray], path: str | os.PathLike[str], fps: float = DEFAULT_FPS
 ) -> pathlib.Path:
     """Writes frames to a video file, atomically, and returns its path.
 
-    The video is written to a hidden file beside ``path`` and moved onto
-    ``path`` (``os.replace``) only once complete, so a reader never sees a
-    half-written video and an existing one is replaced whole or not at all.
+    The video is written to a temporary file beside ``path``
+    (:func:`grab_suite.fileio.atomic_path`), read back, and moved onto
+    ``path`` only if the encoder succeeded and the file decodes (with every
+    frame, for ffmpeg's formats). A reader never sees a half-written video,
+    and a failed write (a full disk, a missing or unwritable folder) leaves
+    an existing video as it was and no temporary file.
 
     Args:
       frames: (height, width, 3) uint8 images, all the same size. For H.264
-        both sides should be even; ffmpeg is told to pad odd ones by a pixel.
+        both sides should be even; an odd one is padded by a black pixel.
       path: Where to write; the suffix picks the format (``VIDEO_SUFFIXES``:
         H.264 in .mp4, .mkv or .mov, or an animated .gif). Missing parent
         folders are created.
@@ -411,6 +527,8 @@ def write_video(
     Raises:
       ValueError: no frames, frames of different shapes or not RGB uint8, an
         unknown suffix or a non-positive ``fps``.
+      VideoWriteError: (an OSError) the video could not be written; the message
+        names ``path``.
     """
     path = check_video_path(path)
     suffix = path.suffix.lower()
@@ -426,30 +544,25 @@ def write_video(
                 f"frame {i}: need (height, width, 3) uint8 like frame 0 {shape}, got "
                 f"{frame.shape} {frame.dtype}"
             )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.stem}.{uuid.uuid4().hex[:8]}.tmp{suffix}")
-    plugin, codec = _WRITERS[suffix]
+    kind, codec = _WRITERS[suffix]
     try:
-        if plugin == "FFMPEG":
-            # macro_block_size=2: pad odd sizes to even instead of resizing
-            # to multiples of 16 (imageio-ffmpeg's default).
-            writer = imageio.get_writer(
-                temporary, format="FFMPEG", fps=fps, codec=codec, macro_block_size=2
-            )
-            with writer:
-                for frame in frames:
-                    writer.append_data(np.asarray(frame))
-        else:
-            # Pillow takes each frame's duration in ms.
-            iio.imwrite(
-                temporary,
-                np.stack([np.asarray(f) for f in frames]),
-                plugin="pillow",
-                duration=1000.0 / fps,
-                loop=0,
-            )
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
+        with atomic_path(path) as temporary:
+            if kind == "ffmpeg":
+                _encode_ffmpeg(frames, temporary, fps, codec or "libx264", path)
+            else:
+                # Pillow takes each frame's duration in ms.
+                iio.imwrite(
+                    temporary,
+                    np.stack([np.asarray(f) for f in frames]),
+                    plugin="pillow",
+                    duration=1000.0 / fps,
+                    loop=0,
+                )
+            _check_written(temporary, len(frames), path, kind)
+    except VideoWriteError:
         raise
+    except OSError as e:
+        # The folder could not be made or written to, or Pillow failed: the
+        # message would name the folder or the temporary file, not the video.
+        raise _write_error(path, str(e)) from e
     return path

@@ -205,3 +205,71 @@ def test_cli_render_unknown_episode_is_a_clear_error(tmp_path, capsys):
     assert cli.main(args) == 2
     assert "unknown episode 'nope'" in capsys.readouterr().err
     assert not out.exists()
+
+
+def _fake_ffmpeg(tmp_path, monkeypatch, *, exit_status):
+    """Puts an ffmpeg in front of the real one that leaves a truncated video when encoding.
+
+    It runs the real encoder, cuts the result to 100 bytes (what a full disk
+    leaves) and exits with ``exit_status``; other calls (probing) go through.
+    """
+    import imageio_ffmpeg
+
+    real = imageio_ffmpeg.get_ffmpeg_exe()
+    script = tmp_path / "ffmpeg"
+    script.write_text(
+        "#!/bin/sh\n"
+        'case " $* " in\n'
+        '  *" -i - "*)\n'
+        "    for out; do :; done\n"
+        f'    "{real}" "$@" || exit $?\n'
+        '    head -c 100 "$out" > "$out.cut" && cat "$out.cut" > "$out" && rm "$out.cut"\n'
+        '    echo "av_interleaved_write_frame(): No space left on device" >&2\n'
+        f"    exit {exit_status} ;;\n"
+        f'  *) exec "{real}" "$@" ;;\n'
+        "esac\n"
+    )
+    script.chmod(0o755)
+    monkeypatch.setenv("IMAGEIO_FFMPEG_EXE", str(script))
+
+
+@pytest.mark.parametrize("exit_status", [1, 0])
+def test_a_failed_encoding_keeps_the_previous_video(tmp_path, monkeypatch, exit_status):
+    # exit 1: ffmpeg reports the full disk; exit 0: it claims success but the
+    # file is truncated, which only reading the result back reveals.
+    folder = tmp_path / "videos"
+    path = rendering.write_video(_frames(5), folder / "clip.mp4", fps=25)
+    good = path.read_bytes()
+    _fake_ffmpeg(tmp_path, monkeypatch, exit_status=exit_status)
+    with pytest.raises(OSError, match="clip.mp4") as raised:
+        rendering.write_video(_frames(8), path, fps=25)
+    assert str(path) in str(raised.value)
+    assert path.read_bytes() == good
+    assert os.listdir(folder) == ["clip.mp4"]  # no temporary file left
+
+
+def test_a_failed_gif_keeps_the_previous_one(tmp_path, monkeypatch):
+    path = rendering.write_video(_frames(3), tmp_path / "clip.gif", fps=25)
+    good = path.read_bytes()
+
+    def full_disk(target, *args, **kwargs):
+        with open(target, "wb") as f:
+            f.write(b"GIF89a")  # the start of a GIF, then the disk is full
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(rendering.iio, "imwrite", full_disk)
+    with pytest.raises(OSError, match="No space left") as raised:
+        rendering.write_video(_frames(3), path, fps=25)
+    assert str(path) in str(raised.value)
+    assert path.read_bytes() == good and os.listdir(tmp_path) == ["clip.gif"]
+
+
+def test_an_unwritable_folder_is_an_error_naming_the_video(tmp_path):
+    # A regular file where the folder should be: no folder can be made there
+    # (unlike a read-only folder, which does not stop root).
+    (tmp_path / "notafolder").write_text("")
+    target = tmp_path / "notafolder" / "clip.mp4"
+    with pytest.raises(OSError) as raised:
+        rendering.write_video(_frames(3), target, fps=25)
+    assert str(target) in str(raised.value)
+    assert os.listdir(tmp_path) == ["notafolder"]
