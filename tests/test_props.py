@@ -138,6 +138,44 @@ def test_mesh_prop_scale(tmp_path):
     assert prop.trimesh.bounds[1][0] == pytest.approx(0.03, rel=1e-6)
 
 
+def test_a_mesh_in_millimetres_is_refused_with_the_scale_that_fixes_it(tmp_path):
+    path = tmp_path / "box.stl"
+    trimesh.creation.box(extents=[50.0, 50.0, 50.0]).export(path)  # a 50 mm box, in mm
+    with pytest.raises(
+        ValueError, match=r"box\.stl.*50 m.*scale=0\.001 \(largest extent 0\.05 m\)"
+    ):
+        MeshProp.from_file(path)
+    prop = MeshProp.from_file(path, scale=0.001)
+    assert prop.mass == pytest.approx(PLA_DENSITY * 0.05**3)  # 0.155 kg, not 1.55e8
+
+
+def test_a_mesh_scaled_twice_is_refused_and_a_real_giant_can_be_allowed(tmp_path):
+    path = tmp_path / "box.stl"
+    trimesh.creation.box(extents=[0.05, 0.05, 0.05]).export(path)  # already in metres
+    with pytest.raises(ValueError, match=r"box\.stl.*5e-05 m.*scale=1 \(largest extent 0\.05 m\)"):
+        MeshProp.from_file(path, scale=0.001)
+    beam = tmp_path / "beam.stl"
+    trimesh.creation.box(extents=[1.5, 0.04, 0.04]).export(beam)
+    with pytest.raises(ValueError, match="check_size=False"):
+        MeshProp.from_file(beam)
+    assert MeshProp.from_file(beam, check_size=False).trimesh.extents[0] == pytest.approx(1.5)
+
+
+_BAD_VALUES = [float("nan"), 0.0, -1.0, float("inf"), "1", True]
+
+
+@pytest.mark.parametrize(
+    ("argument", "value"),
+    [(a, v) for a in ("scale", "mass", "density") for v in _BAD_VALUES]
+    + [("scale", None), ("density", None)],  # mass=None means "from the density"
+)
+def test_bad_scale_mass_or_density_names_the_file_and_argument(tmp_path, argument, value):
+    path = tmp_path / "brick.stl"
+    trimesh.creation.box(extents=[0.06, 0.04, 0.02]).export(path)
+    with pytest.raises(ValueError, match=rf"brick\.stl: {argument} must be a positive"):
+        MeshProp.from_file(path, **{argument: value})
+
+
 def test_non_convex_mesh_refused(tmp_path):
     a = trimesh.creation.box(extents=[0.02, 0.02, 0.02])
     b = trimesh.creation.box(extents=[0.02, 0.02, 0.02])

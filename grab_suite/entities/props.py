@@ -6,7 +6,7 @@ prop's body origin is its centre of mass, and the body holds the geometry and
 inertia. Mass comes from a density (default: PLA, the 3-D printing material
 of the ContactDB objects) or from a given mass.
 
-Shapes whose proportions the issue leaves open are documented and overridable:
+Shapes whose proportions GRAB does not fix are documented and overridable:
 a cylinder is as tall as it is wide, and a pyramid is a square pyramid whose
 eight edges are all equal (height = edge / sqrt(2)).
 """
@@ -24,6 +24,7 @@ from dm_control.composer.observation import observable
 from grab_suite import physics_defaults
 
 __all__ = [
+    "MESH_EXTENT_RANGE_M",
     "PLA_DENSITY",
     "PROP_SIZES",
     "PROP_TYPES",
@@ -56,6 +57,20 @@ _GEOM = "geom"
 _RGBA = (0.55, 0.6, 0.7, 1.0)
 # Relative tolerance on volume(mesh) / volume(hull) for a mesh to count as convex.
 _CONVEXITY_TOLERANCE = 1e-6
+
+# Largest bounding-box extent (m) a mesh file may have in ``MeshProp.from_file``
+# unless ``check_size=False``: a check on the file's units, which mesh files do
+# not record. GRAB's (ContactDB) household objects are a few cm to a few tens of
+# cm across, and an adult hand is about 0.19 m long (Pheasant & Haslegrave 2006,
+# Bodyspace, Table 10.1; ``grab_suite.data.synthetic.HAND_LENGTH_MM``). Below
+# 5 mm an object is much narrower than a fingertip pad (about 15-20 mm, same
+# source) and no capsule finger pair can pinch it; above 1 m (five hand lengths)
+# it is not held in one hand. Any object over 1 mm, 1 cm or 1 inch drawn in a
+# file in millimetres, centimetres or inches lands above 1 m when read as metres.
+MESH_EXTENT_RANGE_M = (0.005, 1.0)
+# Length units a mesh file may be in, with the ``scale`` that turns them into
+# metres, in the order ``from_file``'s size error suggests them.
+_FILE_UNITS = (("millimetres", 0.001), ("centimetres", 0.01), ("inches", 0.0254), ("metres", 1.0))
 
 
 class NonConvexMeshError(ValueError):
@@ -275,20 +290,39 @@ class MeshProp(Prop):
         self._finish(params)
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike[str], *, scale: float = 1.0, **kwargs) -> MeshProp:
+    def from_file(
+        cls,
+        path: str | os.PathLike[str],
+        *,
+        scale: float = 1.0,
+        check_size: bool = True,
+        **kwargs,
+    ) -> MeshProp:
         """Loads a mesh file (STL, OBJ, PLY, ... anything trimesh reads).
 
         Args:
           path: The mesh file.
-          scale: Multiplies the vertices (e.g. 0.001 for a file in mm).
+          scale: Multiplies the vertices, to give metres (0.001 for a file in
+            mm, 0.01 in cm, 0.0254 in inches).
+          check_size: Refuse a mesh whose largest extent, after ``scale``, is
+            outside ``MESH_EXTENT_RANGE_M`` (5 mm to 1 m): most likely a file
+            in other units than ``scale`` assumes.
           **kwargs: Passed to the constructor (mass, density, name, params).
 
         Raises:
           FileNotFoundError: ``path`` does not exist.
-          ValueError: the file is not a readable triangle mesh.
+          ValueError: the file is not a readable triangle mesh; ``scale``,
+            ``mass`` or ``density`` is not a positive, finite number; or the
+            mesh's size is implausible for a hand-held object (the message
+            gives the ``scale`` that would fix it).
           NonConvexMeshError: the mesh is not convex.
         """
         path = os.fspath(path)
+        _check_positive(path, "scale", scale, "(e.g. 0.001 for a file in millimetres)")
+        if kwargs.get("mass") is not None:
+            _check_positive(path, "mass", kwargs["mass"], "in kg (or None: from the density)")
+        if "density" in kwargs:
+            _check_positive(path, "density", kwargs["density"], "in kg/m^3")
         if not os.path.isfile(path):
             raise FileNotFoundError(f"mesh file not found: {path}")
         try:
@@ -297,9 +331,9 @@ class MeshProp(Prop):
             raise ValueError(f"{path}: cannot read mesh: {type(e).__name__}: {e}") from e
         if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
             raise ValueError(f"{path}: cannot read mesh: no triangles found")
-        if not (np.isfinite(scale) and scale > 0):
-            raise ValueError(f"scale must be positive and finite, got {scale!r}")
-        loaded.apply_scale(scale)
+        if check_size:
+            _check_extent(path, float(np.max(loaded.extents)), float(scale))
+        loaded.apply_scale(float(scale))
         name = kwargs.pop("name", None) or _model_name(path)
         return cls(loaded, name=name, source=path, **kwargs)
 
@@ -320,6 +354,38 @@ class MeshProp(Prop):
     @property
     def shape(self) -> str:
         return self._shape
+
+
+def _check_positive(source: str, name: str, value: object, hint: str) -> None:
+    """ValueError naming ``source`` and ``name`` unless ``value`` is a positive, finite number."""
+    try:
+        ok = not isinstance(value, (bool, str)) and bool(np.isfinite(value) and value > 0)
+    except (TypeError, ValueError):  # None, arrays, other objects
+        ok = False
+    if not ok:
+        raise ValueError(
+            f"{source}: {name} must be a positive, finite number {hint}, got {value!r}"
+        )
+
+
+def _check_extent(source: str, raw_extent: float, scale: float) -> None:
+    """Refuses a mesh whose largest extent (``raw_extent * scale`` m) no hand holds."""
+    low, high = MESH_EXTENT_RANGE_M
+    extent = raw_extent * scale
+    if low <= extent <= high:
+        return
+    fixes = [
+        f"if the file is in {unit}, pass scale={factor:g} (largest extent "
+        f"{raw_extent * factor:.3g} m)"
+        for unit, factor in _FILE_UNITS
+        if factor != scale and low <= raw_extent * factor <= high
+    ]
+    advice = "; ".join(fixes) or "check the file's units and pass the scale that gives metres"
+    raise ValueError(
+        f"{source}: its largest extent is {extent:.3g} m (file units x scale={scale:g}), "
+        f"implausible for a hand-held object ({low * 1e3:g} mm to {high:g} m): {advice}. If "
+        f"the object really is this size, pass check_size=False."
+    )
 
 
 def _model_name(path: str) -> str:
