@@ -19,13 +19,13 @@ import logging
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple, Protocol
 
+import acme
 import dm_env
 import numpy as np
 import torch
 from dm_control import composer
 from dm_control.rl import control
 
-from grab_suite._acme import acme
 from grab_suite.agents.ppo.config import PPOConfig
 from grab_suite.agents.ppo.networks import PPONetworks, make_networks
 

@@ -11,10 +11,10 @@ import time
 from collections.abc import Iterator, Sequence
 from typing import Any, TypeVar
 
+import acme
 import numpy as np
 import torch
 
-from grab_suite._acme import acme
 from grab_suite.agents.ppo.acting import POLICY_VARIABLES, Batch, derive_seed
 from grab_suite.agents.ppo.config import PPOConfig
 from grab_suite.agents.ppo.networks import PPONetworks

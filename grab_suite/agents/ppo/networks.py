@@ -18,12 +18,12 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import acme
 import numpy as np
 import torch
 from dm_env import specs as dm_specs
 from torch import nn
 
-from grab_suite._acme import acme
 from grab_suite.agents.ppo.config import PPOConfig
 
 __all__ = [
