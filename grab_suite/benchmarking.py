@@ -4,10 +4,14 @@
 ``env.step`` of the same task at the same number of physics substeps. Both
 start from the same state and apply the same constant joint forces; the raw
 loop leaves the mocap wrist where it is, ``env.step`` moves it every substep.
+``noslip_cost`` compares raw ``mj_step`` on that model without and with the
+NoSlip solver that dm_control's composer arena sets (physics_defaults), in
+the same way.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 
@@ -15,9 +19,16 @@ import mujoco
 import numpy as np
 from dm_control import composer
 
-from grab_suite import suite
+from grab_suite import physics_defaults, suite
 
-__all__ = ["PredictionCost", "StepThroughput", "prediction_cost", "step_throughput"]
+__all__ = [
+    "NoslipCost",
+    "PredictionCost",
+    "StepThroughput",
+    "noslip_cost",
+    "prediction_cost",
+    "step_throughput",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +125,103 @@ def step_throughput(
         env_physics_steps_per_s=physics_steps / env_best,
         env_steps_per_s=n_steps / env_best,
         reset_ms=1e3 * reset_best,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class NoslipCost:
+    """Raw ``mj_step`` throughput of one task's model without and with NoSlip.
+
+    Attributes:
+      noslip_iterations, noslip_tolerance: The NoSlip setting timed as "on"
+        (dm_control's composer arena); "off" is ``noslip_iterations = 0``.
+      off_physics_steps_per_s, on_physics_steps_per_s: Physics steps per
+        second, the best of the interleaved repeats.
+      off_solver_iterations, on_solver_iterations: Constraint-solver
+        iterations per physics step, NoSlip's included (``data.solver_niter``).
+    """
+
+    domain: str
+    task: str
+    noslip_iterations: int
+    noslip_tolerance: float
+    off_physics_steps_per_s: float
+    on_physics_steps_per_s: float
+    off_solver_iterations: float
+    on_solver_iterations: float
+
+    @property
+    def ratio(self) -> float:
+        """Throughput with NoSlip over throughput without (below 1: NoSlip costs time)."""
+        return self.on_physics_steps_per_s / self.off_physics_steps_per_s
+
+
+def _solver_iterations(model: mujoco.MjModel, start: mujoco.MjData, n_steps: int) -> float:
+    """Mean solver iterations per step over ``n_steps`` steps from ``start``."""
+    data = mujoco.MjData(model)
+    mujoco.mj_copyData(data, model, start)
+    total = 0
+    for _ in range(n_steps):
+        mujoco.mj_step(model, data)
+        total += int(np.sum(data.solver_niter[: max(1, data.nisland)]))
+    return total / n_steps
+
+
+def noslip_cost(
+    domain: str = "cube_medium",
+    task: str = "stabilize_constant_noslip",
+    *,
+    n_steps: int = 5000,
+    repeats: int = 3,
+    seed: int = 0,
+) -> NoslipCost:
+    """Times raw ``mj_step`` on one task's model with NoSlip off and on, interleaved.
+
+    Both copies of the model start from the state after ``env.reset()`` and
+    hold the episode's initial joint forces; the mocap wrist stays put. "On"
+    is dm_control's composer arena setting
+    (``physics_defaults.DM_CONTROL_NOSLIP_ITERATIONS``, tolerance
+    ``DM_CONTROL_NOSLIP_TOLERANCE``), "off" ``noslip_iterations = 0``.
+
+    Args:
+      domain, task: The named task whose compiled model is timed.
+      n_steps: Physics steps per timed run.
+      repeats: Timed runs of each setting, interleaved; the best of each is kept.
+      seed: Task seed.
+    """
+    if n_steps < 1 or repeats < 1:
+        raise ValueError(f"n_steps and repeats must be >= 1, got {n_steps!r}, {repeats!r}")
+    env = suite.load(domain, task, task_kwargs={"random": seed})
+    env.reset()
+    source = env.physics.model.ptr
+    start = mujoco.MjData(source)
+    mujoco.mj_copyData(start, source, env.physics.data.ptr)
+    start.ctrl[:] = env.task.initial_joint_forces
+    models = {"off": copy.copy(source), "on": copy.copy(source)}
+    models["off"].opt.noslip_iterations = 0
+    models["on"].opt.noslip_iterations = physics_defaults.DM_CONTROL_NOSLIP_ITERATIONS
+    models["on"].opt.noslip_tolerance = physics_defaults.DM_CONTROL_NOSLIP_TOLERANCE
+    best = {name: np.inf for name in models}
+    for _ in range(repeats):
+        for name, model in models.items():
+            data = mujoco.MjData(model)
+            mujoco.mj_copyData(data, model, start)
+            t0 = time.perf_counter()
+            mujoco.mj_step(model, data, nstep=n_steps)
+            best[name] = min(best[name], time.perf_counter() - t0)
+    iterations = {
+        name: _solver_iterations(m, start, min(n_steps, 1000)) for name, m in models.items()
+    }
+    env.close()
+    return NoslipCost(
+        domain=domain,
+        task=task,
+        noslip_iterations=physics_defaults.DM_CONTROL_NOSLIP_ITERATIONS,
+        noslip_tolerance=physics_defaults.DM_CONTROL_NOSLIP_TOLERANCE,
+        off_physics_steps_per_s=n_steps / best["off"],
+        on_physics_steps_per_s=n_steps / best["on"],
+        off_solver_iterations=iterations["off"],
+        on_solver_iterations=iterations["on"],
     )
 
 

@@ -20,10 +20,13 @@ from dm_control import mjcf
 
 __all__ = [
     "DEFAULT",
+    "DM_CONTROL_NOSLIP_ITERATIONS",
+    "DM_CONTROL_NOSLIP_TOLERANCE",
     "PhysicsParameters",
     "apply_contact",
     "apply_options",
     "configure",
+    "with_dm_control_noslip",
 ]
 
 # Collision bitmasks (MuJoCo collides two geoms when contype1 & conaffinity2
@@ -60,7 +63,7 @@ class PhysicsParameters:
       cone: Friction cone type. "elliptic", because the thesis's cone K
         (Eq. 2.4 / 3.5) is elliptic; MuJoCo's pyramidal cone approximates it
         and makes friction direction-dependent, which would bias the slip
-        threshold tests (issue 5) against the analytic m*g/mu.
+        threshold tests against the analytic m*g/mu.
       impratio: Ratio of frictional to normal constraint impedance. 1.0,
         MuJoCo's default: the thesis tuned solref/solimp under it (it never
         mentions impratio), and its slip characterisation (Figs. 3.4-3.6)
@@ -71,6 +74,22 @@ class PhysicsParameters:
         without changing the geometry. ``tests/test_physics_defaults.py``
         proves the choice with the thesis's own Fig. 3.7 test. (MuJoCo 4
         has it on by default; the flag is always written explicitly.)
+      noslip_iterations: Iterations of MuJoCo's NoSlip post-solver, which
+        re-solves the friction rows as hard constraints to suppress the
+        soft-contact creep. 0 (off), MuJoCo's default: the thesis ran
+        MuJoCo's defaults for the options it does not mention, and its slip
+        characterisation and zero-crossing detector (Secs. 3.4.5, 3.9, Figs.
+        3.4-3.6, 3.11) describe the soft contact, creep included.
+        dm_control's composer arena (``composer/arena.xml``) sets 5 with
+        tolerance 0, which the tasks inherited until this field was written
+        explicitly. Measured with MuJoCo 4.0.1: NoSlip leaves the condim-6
+        wall test as it is (``analysis.slip_characterization``) but makes the
+        tasks' constant-force grasps hold longer (embedded set: 0.91 s mean
+        stable duration against 0.57 s), so the wall test would not describe
+        the tasks' contacts; and a raw step takes about three times as long
+        (``grab-suite bench``).
+      noslip_tolerance: Early-termination tolerance of the NoSlip solver;
+        1e-6, MuJoCo's default (unused while ``noslip_iterations`` is 0).
       gravity: Gravity vector in m/s^2 (standard gravity, ISO 80000-3).
       weld_solref: solref of the mocap-to-wrist weld. (0.005, 1): the same
         stiffness as the contacts (thesis Sec. 3.11), so the wrist follows the
@@ -85,6 +104,8 @@ class PhysicsParameters:
     cone: str = "elliptic"
     impratio: float = 1.0
     multiccd: bool = True
+    noslip_iterations: int = 0
+    noslip_tolerance: float = 1e-6
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.80665)
     weld_solref: tuple[float, float] = (0.005, 1.0)
 
@@ -111,6 +132,19 @@ class PhysicsParameters:
         if self.cone not in ("elliptic", "pyramidal"):
             raise ValueError(f"cone must be 'elliptic' or 'pyramidal', got {self.cone!r}")
         _check_positive("impratio", [self.impratio])
+        if (
+            isinstance(self.noslip_iterations, bool)
+            or not isinstance(self.noslip_iterations, (int, np.integer))
+            or self.noslip_iterations < 0
+        ):
+            raise ValueError(
+                f"noslip_iterations must be an integer >= 0 (0 turns the NoSlip solver "
+                f"off), got {self.noslip_iterations!r}"
+            )
+        if not (np.isfinite(self.noslip_tolerance) and self.noslip_tolerance >= 0):
+            raise ValueError(
+                f"noslip_tolerance must be finite and >= 0, got {self.noslip_tolerance!r}"
+            )
         _check_shape("gravity", self.gravity, 3)
 
 
@@ -130,6 +164,22 @@ def _check_positive(name: str, values: Iterable[float]) -> None:
 
 DEFAULT = PhysicsParameters()
 
+# The NoSlip solver as dm_control's composer arena (``composer/arena.xml``)
+# sets it, which every composer model inherited before PhysicsParameters
+# chose it: the "with NoSlip" side of the comparisons in the slip
+# characterisation and ``grab-suite bench``.
+DM_CONTROL_NOSLIP_ITERATIONS = 5
+DM_CONTROL_NOSLIP_TOLERANCE = 0.0
+
+
+def with_dm_control_noslip(params: PhysicsParameters = DEFAULT) -> PhysicsParameters:
+    """``params`` with the NoSlip solver of dm_control's composer arena (5 iterations, tol 0)."""
+    return dataclasses.replace(
+        params,
+        noslip_iterations=DM_CONTROL_NOSLIP_ITERATIONS,
+        noslip_tolerance=DM_CONTROL_NOSLIP_TOLERANCE,
+    )
+
 
 def apply_options(mjcf_model: mjcf.RootElement, params: PhysicsParameters = DEFAULT) -> None:
     """Writes the global ``<option>`` values of ``params`` into a root model."""
@@ -137,6 +187,9 @@ def apply_options(mjcf_model: mjcf.RootElement, params: PhysicsParameters = DEFA
     option.timestep = params.timestep
     option.cone = params.cone
     option.impratio = params.impratio
+    # Always written: dm_control's composer arena sets noslip_iterations=5.
+    option.noslip_iterations = params.noslip_iterations
+    option.noslip_tolerance = params.noslip_tolerance
     option.gravity = params.gravity
     option.flag.multiccd = "enable" if params.multiccd else "disable"
 

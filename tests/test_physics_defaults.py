@@ -1,4 +1,4 @@
-"""Physics defaults: values and sources, validation, and the multiccd choice."""
+"""Physics defaults: values and sources, validation, what the compiled model holds, multiccd."""
 
 import dataclasses
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from dm_control import mjcf
 
-from grab_suite import physics_defaults
+from grab_suite import benchmarking, physics_defaults, suite
 from grab_suite.entities import Cylinder, GraspArena
 from grab_suite.physics_defaults import DEFAULT, PhysicsParameters
 
@@ -20,13 +20,20 @@ def test_thesis_values():
     assert DEFAULT.solref == (0.005, 1.0)
     # Thesis Sec. 3.4.3: torsional friction in the order of 1e-1.
     assert 0.05 <= DEFAULT.friction[1] <= 0.5
+    # The thesis ran MuJoCo's defaults for what it does not mention: no
+    # noslip post-solver, so the soft-contact creep of Sec. 3.4.5 is kept.
+    assert DEFAULT.noslip_iterations == 0
 
 
 def test_options_written_to_model():
-    arena = GraspArena(params=dataclasses.replace(DEFAULT, timestep=0.002, impratio=5.0))
-    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    params = dataclasses.replace(
+        DEFAULT, timestep=0.002, impratio=5.0, noslip_iterations=3, noslip_tolerance=1e-9
+    )
+    physics = mjcf.Physics.from_mjcf_model(GraspArena(params=params).mjcf_model)
     assert physics.model.opt.timestep == 0.002
     assert physics.model.opt.impratio == 5.0
+    assert physics.model.opt.noslip_iterations == 3
+    assert physics.model.opt.noslip_tolerance == 1e-9
     assert physics.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
     # MuJoCo 4 turns multiccd on by default (a disable bit); older versions
     # need the enable flag. We always write the flag, so either way it is on.
@@ -47,11 +54,73 @@ def test_options_written_to_model():
         ("solref", (0.005, float("nan"))),
         ("friction", (0.0, 0.1, 0.0)),
         ("cone", "round"),
+        ("noslip_iterations", -1),
+        ("noslip_iterations", 2.5),
+        ("noslip_tolerance", -1e-6),
+        ("noslip_tolerance", float("nan")),
     ],
 )
 def test_invalid_values_rejected(field, value):
     with pytest.raises(ValueError, match=field):
         PhysicsParameters(**{field: value})
+
+
+def _chosen_options(params: PhysicsParameters) -> dict[str, object]:
+    """The ``mjOption`` fields that ``params`` chooses, as MuJoCo stores them."""
+    cone = getattr(mujoco.mjtCone, f"mjCONE_{params.cone.upper()}")
+    return {
+        "timestep": params.timestep,
+        "cone": int(cone),
+        "impratio": params.impratio,
+        "gravity": params.gravity,
+        "noslip_iterations": params.noslip_iterations,
+        "noslip_tolerance": params.noslip_tolerance,
+    }
+
+
+def _expected_flags(params: PhysicsParameters, default: mujoco.MjOption) -> dict[str, int]:
+    """disableflags/enableflags: MuJoCo's defaults with multiccd as ``params`` chooses."""
+    disable, enable = int(default.disableflags), int(default.enableflags)
+    dsbl = getattr(mujoco.mjtDisableBit, "mjDSBL_MULTICCD", None)  # MuJoCo >= 4
+    if dsbl is not None:
+        disable = disable & ~int(dsbl) if params.multiccd else disable | int(dsbl)
+    else:
+        enbl = int(mujoco.mjtEnableBit.mjENBL_MULTICCD)
+        enable = enable | enbl if params.multiccd else enable & ~enbl
+    return {"disableflags": disable, "enableflags": enable}
+
+
+def _flag_names(enum: type, bits: int) -> list[str]:
+    return sorted(
+        name for name, bit in enum.__members__.items() if not name.startswith("mjN") and bits & bit
+    )
+
+
+def test_compiled_task_model_inherits_no_unchosen_option():
+    # Every field of model.opt is either chosen by physics_defaults or
+    # MuJoCo's own compiled default: nothing comes from dm_control's
+    # composer arena (composer/arena.xml) or any other inherited MJCF.
+    env = suite.load("cube_medium", "stabilize_constant", task_kwargs={"random": 0})
+    env.reset()  # composer recompiles on reset
+    opt = env.physics.model.opt
+    default = mujoco.MjModel.from_xml_string("<mujoco/>").opt
+    fields = sorted(n for n in dir(default) if not n.startswith("_"))
+    chosen = _chosen_options(DEFAULT)
+    expected = {**chosen, **_expected_flags(DEFAULT, default)}
+    assert set(expected) <= set(fields)  # the names above are mjOption's
+    assert len(fields) > len(expected)  # and MuJoCo's defaults cover the rest
+    wrong = {}
+    for name in fields:
+        want = expected.get(name, getattr(default, name))
+        got = getattr(opt, name)
+        if not np.array_equal(np.asarray(got), np.asarray(want)):
+            wrong[name] = (got, want)
+    flags = {"disableflags": mujoco.mjtDisableBit, "enableflags": mujoco.mjtEnableBit}
+    for name, enum in flags.items():
+        if name in wrong:  # name the bits
+            got, want = wrong[name]
+            wrong[name] = (_flag_names(enum, got), _flag_names(enum, want))
+    assert not wrong, f"model.opt (compiled, expected) not chosen by physics_defaults: {wrong}"
 
 
 def _cylinder_between_boxes(params, *, torque=0.02, seconds=3.0):
@@ -103,3 +172,12 @@ def test_multiccd_stops_free_rotation_of_cylinder_between_boxes():
     # The shipped defaults hold it too.
     default_angle, default_drop = _cylinder_between_boxes(DEFAULT)
     assert default_angle < 1.0 and default_drop < 0.005
+
+
+def test_bench_times_noslip_off_and_on_side_by_side():
+    cost = benchmarking.noslip_cost(n_steps=200, repeats=1)
+    assert cost.noslip_iterations == physics_defaults.DM_CONTROL_NOSLIP_ITERATIONS == 5
+    assert cost.off_physics_steps_per_s > 0 and cost.on_physics_steps_per_s > 0
+    assert cost.ratio == pytest.approx(cost.on_physics_steps_per_s / cost.off_physics_steps_per_s)
+    # NoSlip ran in the "on" copy only: each step adds its iterations.
+    assert cost.on_solver_iterations > cost.off_solver_iterations + 1

@@ -132,7 +132,8 @@ class GraspArena(composer.Arena):
 
         Args:
           name: MJCF model name.
-          params: Physics options (timestep, cone, gravity, ...) for the world.
+          params: Physics options for the world (timestep, cone, impratio, NoSlip,
+            multiccd, gravity), written over those of dm_control's composer arena.
           floor: Add a ground plane at z = 0 (with the same contact parameters).
           workspace_centre: Where the grasp is put; the cameras are laid out
             around it.
