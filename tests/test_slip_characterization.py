@@ -1,5 +1,6 @@
 """The sphere-on-wall slip study (thesis Secs. 3.4.4, 3.4.5, 3.9; Figs. 3.4-3.6, 3.11)."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -109,6 +110,38 @@ def test_default_forces_cover_the_thesis_range():
     assert len(near) >= 8 and not np.any(np.isclose(near, sc.analytic_threshold()))
 
 
+def _noslip(params=DEFAULT, **changes):
+    """``params`` with dm_control's NoSlip (composer/arena.xml: 5 iterations, tolerance 0)."""
+    return dataclasses.replace(params, noslip_iterations=5, noslip_tolerance=0.0, **changes)
+
+
+def test_noslip_removes_the_creep_where_it_acts_and_keeps_the_threshold():
+    sliding_only = dataclasses.replace(DEFAULT, condim=3)
+    creep = sc.simulate_wall_sphere(20.0, 0.005, duration=0.5, params=sliding_only)
+    held = sc.simulate_wall_sphere(20.0, 0.005, duration=0.5, params=_noslip(sliding_only))
+    assert creep.slip_rate_m_s > 1e-3  # soft contact: mm/s creep (thesis Sec. 3.4.5)
+    assert abs(held.slip_rate_m_s) < 1e-9 and abs(held.height[-1]) < 1e-9  # NoSlip: none
+    # Below the threshold NoSlip cannot hold the sphere: it still slides off.
+    falling = sc.simulate_wall_sphere(2.0, 0.005, duration=0.5, params=_noslip(sliding_only))
+    expected = (sc.THESIS_MASS_KG * G - 2.0) / sc.THESIS_MASS_KG
+    assert falling.acceleration_m_s2 == pytest.approx(expected, rel=0.05)
+    # So the threshold stays at m*g/mu.
+    result = sc.sweep(0.005, forces=FORCES, duration=0.5, params=_noslip(sliding_only))
+    assert abs(result.error_percent) < 3
+    assert result.constant_slip_rate_range_m_s[1] < 1e-9
+
+
+def test_noslip_leaves_the_condim_6_wall_sphere_as_it_is():
+    # MuJoCo's NoSlip does not act on the locked sphere's condim-6 contact:
+    # creep, penetration and crossings are those of the soft contact.
+    for force in (4.1, 20.0):
+        off = sc.simulate_wall_sphere(force, 0.005, duration=0.5)
+        on = sc.simulate_wall_sphere(force, 0.005, duration=0.5, params=_noslip())
+        assert on.slip_rate_m_s == pytest.approx(off.slip_rate_m_s, rel=1e-6)
+        assert on.final_distance_m == pytest.approx(off.final_distance_m, rel=1e-6)
+        assert on.crossings == off.crossings
+
+
 def test_characterize_writes_json_and_figures(tmp_path):
     report = sc.characterize(
         tmp_path, forces=FORCES, duration=0.6, display_forces=(4.1, 10.0), progress=False
@@ -129,9 +162,29 @@ def test_characterize_writes_json_and_figures(tmp_path):
         assert len(entry["sweep"]) == len(FORCES)
         assert abs(entry["error_percent"]) < 3
     assert data["physics"]["solimp"] == list(DEFAULT.solimp)
+    assert data["physics"]["noslip_iterations"] == 0
     assert len(data["figures"]) == 4
     for name in data["figures"]:
         assert (tmp_path / name).stat().st_size > 1000
+    # With and without dm_control's NoSlip, at the physics defaults' condim
+    # 6 and at condim 3 (sliding friction only).
+    rows = data["noslip_comparison"]["rows"]
+    table = {(r["time_constant_s"], r["condim"], r["noslip_iterations"]): r for r in rows}
+    assert set(table) == {(t, c, n) for t in (0.02, 0.005) for c in (6, 3) for n in (0, 5)}
+    for tc in (0.02, 0.005):
+        main = data[f"{tc:g}"]
+        off, on = table[tc, 6, 0], table[tc, 6, 5]
+        assert off["detected_threshold_N"] == main["detected_threshold_N"]  # the main sweep
+        assert on["detected_threshold_N"] == pytest.approx(off["detected_threshold_N"])
+        assert on["constant_slip_rate_m_s"] == pytest.approx(off["constant_slip_rate_m_s"])
+        assert table[tc, 3, 0]["constant_slip_rate_m_s"] > 1e-3  # creep
+        assert abs(table[tc, 3, 5]["constant_slip_rate_m_s"]) < 1e-9  # none
+        for row in (table[tc, c, n] for c in (6, 3) for n in (0, 5)):
+            assert abs(row["error_percent"]) < 3
+            assert row["frequency_gap_hz"][0] == 0.0  # holding runs never cross
+            assert row["slipping_frequency_hz"][1] > 5.0  # slipping runs oscillate
+    report_md = (tmp_path / "report.md").read_text()
+    assert "NoSlip" in report_md and report_md.count("\n| 0.005 |") == 5
 
 
 def test_cli_quick(tmp_path, capsys):

@@ -102,6 +102,17 @@ Definitions:
   the upper (holding) end of the bracket is returned.
 * ``analytic_threshold_N``: m*g/mu with mu the sliding coefficient in use and
   g the magnitude of the model's gravity (9.80665 m/s^2 by default).
+
+With and without NoSlip (``noslip_comparison`` in the JSON and
+``report.md``): MuJoCo's NoSlip post-solver re-solves the friction rows as
+hard constraints, which is meant to remove the constant creep. The study
+repeats each sweep with it off (``physics_defaults.DEFAULT``) and on as
+dm_control's composer arena sets it (5 iterations, tolerance 0), at the
+physics defaults' condim 6 and at condim 3 (sliding friction only). Measured
+with MuJoCo 4.0.1: at condim 3 NoSlip removes the creep (below 1e-9 m/s, from
+2.5 mm/s at T = 0.005 s) and the threshold stays at m*g/mu, since NoSlip
+keeps the friction cone; at condim 6 it leaves the locked sphere's creep,
+penetration and crossings as they are.
 """
 
 from __future__ import annotations
@@ -117,13 +128,14 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from grab_suite import physics_defaults
+from grab_suite import fileio, physics_defaults
 from grab_suite.physics_defaults import DEFAULT, PhysicsParameters
 
 __all__ = [
     "ACCELERATION_TOL_M_S2",
     "CONTACT_EPS_M",
     "DISPLAY_FORCES_N",
+    "NOSLIP_CONDIMS",
     "SPHERE_RADIUS_M",
     "THESIS_MASS_KG",
     "THESIS_THRESHOLD_RANGE_N",
@@ -136,6 +148,7 @@ __all__ = [
     "characterize",
     "default_forces",
     "detected_threshold",
+    "noslip_comparison",
     "simulate_wall_sphere",
     "sweep",
 ]
@@ -184,6 +197,10 @@ WINDOW_S = 0.05
 DEFAULT_REFINE_TOL = 1e-3
 # Safety cap on bisection steps (a 1e-3 tolerance from a 10% bracket takes 7).
 _MAX_BISECTIONS = 40
+# Contact dimensionalities of the NoSlip comparison (our choice): the physics
+# defaults' (6) and 3, sliding friction only, where NoSlip acts on the
+# locked sphere (module docstring).
+NOSLIP_CONDIMS = (DEFAULT.condim, 3)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -649,6 +666,75 @@ def detected_threshold(
     ).detected_threshold_N  # fmt: skip
 
 
+def _noslip_settings(params: PhysicsParameters) -> tuple[PhysicsParameters, PhysicsParameters]:
+    """(without NoSlip, with dm_control's NoSlip), otherwise ``params``."""
+    off = params
+    if params.noslip_iterations != 0:
+        off = dataclasses.replace(
+            params, noslip_iterations=0, noslip_tolerance=DEFAULT.noslip_tolerance
+        )
+    return off, physics_defaults.with_dm_control_noslip(params)
+
+
+def _noslip_row(result: SlipSweep, params: PhysicsParameters) -> dict[str, Any]:
+    slipping = [r.crossing_frequency_hz for r in result.runs if result._slips(r) and r.crossings]
+    return {
+        "time_constant_s": result.time_constant,
+        "condim": params.condim,
+        "noslip_iterations": params.noslip_iterations,
+        "noslip_tolerance": params.noslip_tolerance,
+        "analytic_threshold_N": result.analytic_threshold_N,
+        "detected_threshold_N": result.detected_threshold_N,
+        "error_percent": result.error_percent,
+        "constant_slip_rate_m_s": result.constant_slip_rate_m_s,
+        "constant_slip_rate_range_m_s": list(result.constant_slip_rate_range_m_s),
+        "frequency_threshold_hz": result.frequency_threshold_hz,
+        "frequency_gap_hz": _jsonable(result.calibration.gap_hz),
+        "slipping_frequency_hz": [min(slipping), max(slipping)] if slipping else [None, None],
+    }
+
+
+def noslip_comparison(
+    time_constant: float,
+    *,
+    mass: float = THESIS_MASS_KG,
+    friction: float = 1.0,
+    forces: Sequence[float] | None = None,
+    duration: float = 1.0,
+    refine_tol: float = DEFAULT_REFINE_TOL,
+    params: PhysicsParameters = DEFAULT,
+    condims: Sequence[int] = NOSLIP_CONDIMS,
+    done: SlipSweep | None = None,
+    on_run: Callable[[SlipRun], None] | None = None,
+) -> list[dict[str, Any]]:
+    """The sweep without and with dm_control's NoSlip, at each of ``condims``.
+
+    Args:
+      time_constant, mass, friction, forces, duration, refine_tol, on_run: As
+        for :func:`sweep`.
+      params: Every other physics value; its NoSlip setting is replaced.
+      condims: Contact dimensionalities to compare at.
+      done: The sweep already run with ``params`` itself (reused, not rerun).
+
+    Returns:
+      One JSON-ready row per (condim, NoSlip setting): the thresholds, the
+      constant slip rate (m/s), the calibrated crossing-frequency threshold
+      and gap (Hz), and the range of the slipping runs' crossing frequencies.
+    """
+    rows = []
+    for condim in dict.fromkeys(condims):
+        for setting in _noslip_settings(dataclasses.replace(params, condim=condim)):
+            if done is not None and setting == params:
+                result = done
+            else:
+                result = sweep(
+                    time_constant, mass=mass, friction=friction, forces=forces,
+                    duration=duration, refine_tol=refine_tol, params=setting, on_run=on_run,
+                )  # fmt: skip
+            rows.append(_noslip_row(result, setting))
+    return rows
+
+
 def characterize(
     out_dir: str | os.PathLike[str],
     *,
@@ -660,18 +746,19 @@ def characterize(
     refine_tol: float = DEFAULT_REFINE_TOL,
     display_forces: Sequence[float] = DISPLAY_FORCES_N,
     params: PhysicsParameters = DEFAULT,
+    noslip_condims: Sequence[int] = NOSLIP_CONDIMS,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Runs the study; writes ``slip_characterization.json`` and the figures.
+    """Runs the study; writes ``slip_characterization.json``, ``report.md`` and the figures.
 
     Returns the JSON's dict. Its key per time constant (``f"{T:g}"``, e.g.
     "0.02" and "0.005") holds :meth:`SlipSweep.summary` (the thresholds,
     calibrated frequency thresholds, sweep and bisection) plus the runs of
-    ``display_forces`` drawn in the figures.
+    ``display_forces`` drawn in the figures. ``noslip_comparison`` holds
+    :func:`noslip_comparison`'s rows for every time constant at
+    ``noslip_condims`` (empty: no comparison).
     """
     from tqdm import tqdm
-
-    from grab_suite.experiment import write_json_atomic
 
     start = time.perf_counter()
     out_dir = os.fspath(out_dir)
@@ -681,8 +768,13 @@ def characterize(
     forces = np.unique(np.asarray(forces, dtype=float))
     results: dict[str, SlipSweep] = {}
     shown: dict[str, list[SlipRun]] = {}
+    comparison: list[dict[str, Any]] = []
+    extra_sweeps = 2 * len(dict.fromkeys(noslip_condims))
+    if any(_noslip_settings(dataclasses.replace(params, condim=c))[0] == params
+           for c in noslip_condims):  # fmt: skip
+        extra_sweeps -= 1  # the main sweep is reused
     with tqdm(
-        total=len(time_constants) * (len(forces) + len(display_forces)),
+        total=len(time_constants) * ((1 + extra_sweeps) * len(forces) + len(display_forces)),
         desc="slip sweep",
         unit="run",
         disable=not progress,
@@ -702,6 +794,11 @@ def characterize(
                     )
                 )
                 bar.update()
+            comparison += noslip_comparison(
+                tc, mass=mass, friction=friction, forces=forces, duration=duration,
+                refine_tol=refine_tol, params=params, condims=noslip_condims,
+                done=results[key], on_run=lambda _: bar.update(),
+            )  # fmt: skip
 
     report: dict[str, Any] = {
         "study": "sphere held against a vertical wall (thesis Secs. 3.4.4, 3.4.5, 3.9)",
@@ -725,10 +822,78 @@ def characterize(
             dict(r.summary(), non_constant_slip=result._slips(r)) for r in shown[key]
         ]
         report[key] = entry
+    report["noslip_comparison"] = {
+        "off": "noslip_iterations 0 (MuJoCo's default; physics_defaults.DEFAULT)",
+        "on": (
+            f"noslip_iterations {physics_defaults.DM_CONTROL_NOSLIP_ITERATIONS}, "
+            f"noslip_tolerance {physics_defaults.DM_CONTROL_NOSLIP_TOLERANCE:g} "
+            "(dm_control's composer/arena.xml)"
+        ),
+        "rows": comparison,
+    }
     report["figures"] = _plots(results, shown, out_dir, mass * report["g_m_s2"])
     report["seconds"] = time.perf_counter() - start
-    write_json_atomic(os.path.join(out_dir, "slip_characterization.json"), report)
+    fileio.write_json(os.path.join(out_dir, "slip_characterization.json"), report)
+    fileio.write_text(os.path.join(out_dir, "report.md"), _report_markdown(report))
     return report
+
+
+def _mm_s(value: float | None) -> str:
+    return "n/a" if value is None or math.isnan(value) else f"{1e3 * value:.3g}"
+
+
+def _hz_range(values: Sequence[float | None]) -> str:
+    lo, hi = values
+    if lo is None:
+        return "none"
+    return f"{lo:.3g}-{'inf' if hi is None else f'{hi:.3g}'}"
+
+
+def _report_markdown(report: dict[str, Any]) -> str:
+    """The study's ``report.md``: thresholds, and the NoSlip comparison."""
+    lines = [
+        "# Slip characterisation: a sphere held against a vertical wall",
+        "",
+        f"Thesis Secs. 3.4.4, 3.4.5 and 3.9 (Figs. 3.4-3.6, 3.11): {report['mass_kg']:g} kg, "
+        f"mu = {report['friction']:g}, rotation locked, {report['duration_s']:g} s per run. "
+        "Figures and every run: `slip_characterization.json`.",
+        "",
+        "| solref T (s) | analytic m*g/mu (N) | detected threshold (N) | error (%) "
+        "| crossing-frequency threshold (Hz) | constant slip (mm/s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for key, entry in report.items():
+        if isinstance(entry, dict) and "detected_threshold_N" in entry:
+            lines.append(
+                f"| {key} | {entry['analytic_threshold_N']:.4f} "
+                f"| {entry['detected_threshold_N']:.4f} | {entry['error_percent']:+.3f} "
+                f"| {entry['frequency_threshold_hz']:.3g} "
+                f"| {_mm_s(entry['constant_slip_rate_m_s'])} |"
+            )
+    noslip = report["noslip_comparison"]
+    if noslip["rows"]:
+        lines += [
+            "",
+            "## With and without MuJoCo's NoSlip post-solver",
+            "",
+            f"NoSlip off: {noslip['off']}.",
+            f"NoSlip on: {noslip['on']}.",
+            "Constant slip: the median creep of the holding runs. Frequency gap: from the",
+            "holding runs' highest crossing frequency to the slipping runs' lowest above it.",
+            "",
+            "| solref T (s) | condim | NoSlip iterations | detected threshold (N) | error (%) "
+            "| constant slip (mm/s) | frequency gap (Hz) | slipping runs' crossings (Hz) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for row in noslip["rows"]:
+            lines.append(
+                f"| {row['time_constant_s']:g} | {row['condim']} | {row['noslip_iterations']} "
+                f"| {row['detected_threshold_N']:.4f} | {row['error_percent']:+.3f} "
+                f"| {_mm_s(row['constant_slip_rate_m_s'])} "
+                f"| {_hz_range(row['frequency_gap_hz'])} "
+                f"| {_hz_range(row['slipping_frequency_hz'])} |"
+            )
+    return "\n".join(lines) + "\n"
 
 
 def _plots(
@@ -743,9 +908,9 @@ def _plots(
     paths = []
 
     def save(fig: Any, name: str) -> None:
-        path = os.path.join(out, name)
         fig.tight_layout()
-        fig.savefig(path, dpi=110)
+        with fileio.atomic_path(os.path.join(out, name)) as temporary:
+            fig.savefig(temporary, dpi=110)
         plt.close(fig)
         paths.append(name)
 
