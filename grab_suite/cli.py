@@ -34,7 +34,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from grab_suite.benchmarking import prediction_cost, step_throughput
+    from grab_suite.benchmarking import noslip_cost, prediction_cost, step_throughput
 
     table = Table(title=f"env.step against raw mj_step on the same model ({args.domain})")
     for column in (
@@ -75,6 +75,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     print(f"ratio env/raw with slip: {with_slip.ratio:.3f}")
     print(f"reset: {without.reset_ms:.1f} ms without slip (goal < 50 ms)")
     print(f"{without.substeps} physics substeps per env step")
+    n = noslip_cost(
+        args.domain, noslip, n_steps=args.steps * without.substeps, repeats=args.repeats
+    )
+    print(
+        f"NoSlip off/on ({n.noslip_iterations} iterations, dm_control's arena), raw mj_step: "
+        f"{n.off_physics_steps_per_s:.0f}/{n.on_physics_steps_per_s:.0f} physics steps/s, "
+        f"ratio on/off {n.ratio:.3f}; solver iterations per step "
+        f"{n.off_solver_iterations:.1f}/{n.on_solver_iterations:.1f}"
+    )
     p = prediction_cost(args.horizon)
     print(
         f"slip prediction, horizon {p.horizon}: {1e3 * p.prediction_s:.2f} ms; "
