@@ -1,15 +1,18 @@
 """RayCollector: bit-identical to LocalCollector, survives worker death, trains; make_collector.
 
-One Ray instance (2 CPUs, no dashboard) serves the module. The environment is the grasp
+A local Ray instance listens on loopback only. One Ray instance (2 CPUs, started by
+`start_local_ray`) serves the module. The environment is the grasp
 task without slip (~2 ms a step), wrapped to record each batch's episode ids per slot and,
 for the worker-death tests, to kill its own process at a given step.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import functools
+import ipaddress
 import logging
 import os
 import sys
@@ -22,10 +25,12 @@ import torch
 from dm_control.rl import control
 
 ray = pytest.importorskip("ray")
+psutil = pytest.importorskip("psutil")  # a dependency of Ray
 
 from grab_suite import suite  # noqa: E402
 from grab_suite.agents import ppo  # noqa: E402
-from grab_suite.agents.ppo.distributed import _batches_equal  # noqa: E402
+from grab_suite.agents.ppo import distributed  # noqa: E402
+from grab_suite.agents.ppo.distributed import _batches_equal, start_local_ray  # noqa: E402
 
 # Ray's workers cannot import this test module by name: its classes travel by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -120,6 +125,67 @@ def assert_batches_equal(a: ppo.Batch, b: ppo.Batch) -> None:
     assert _batches_equal(a, b)
 
 
+def is_loopback(host: str) -> bool:
+    """127.0.0.0/8 or ::1, also written as an IPv4-mapped IPv6 address (::ffff:127.0.0.1)."""
+    address = ipaddress.ip_address(host.split("%")[0])
+    if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is not None:
+        address = address.ipv4_mapped
+    return address.is_loopback
+
+
+def listening_sockets(processes: list[Any]) -> list[tuple[str, int, str, int]]:
+    """(process name, pid, address, port) of every listening TCP socket of ``processes``."""
+    found = []
+    for process in processes:
+        with contextlib.suppress(psutil.NoSuchProcess):  # e.g. a worker that just exited
+            name = process.name()
+            for connection in process.net_connections(kind="tcp"):
+                if connection.status == psutil.CONN_LISTEN:
+                    found.append((name, process.pid, connection.laddr.ip, connection.laddr.port))
+    return found
+
+
+def process_id() -> int:
+    return os.getpid()
+
+
+def test_local_ray_listens_on_loopback_only_and_reports_no_usage(monkeypatch):
+    """Every process of a local Ray instance (this driver, the GCS, the raylet, agents,
+    workers) listens on loopback only, none would report usage stats, and RAY_ADDRESS
+    does not make the local start join another cluster. Runs before the module's Ray
+    instance exists (in file order); skipped otherwise."""
+    if ray.is_initialized():
+        pytest.skip("Ray is already running in this process")
+    # A nightly wheel reports usage by default; the user's environment asks for it too.
+    usage_lib = pytest.importorskip("ray._common.usage.usage_lib")
+    monkeypatch.setattr(usage_lib, "is_nightly_wheel", lambda: True)
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "1")
+    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:9")  # nothing listens there
+    start_local_ray(num_cpus=1)
+    try:
+        worker_pid = ray.get(ray.remote(process_id).remote())
+        driver = psutil.Process()
+        processes = [driver, *driver.children(recursive=True)]
+        assert worker_pid in {process.pid for process in processes}
+        sockets = listening_sockets(processes)
+        assert {"gcs_server", "raylet"} <= {name for name, *_ in sockets}, sockets
+        assert driver.pid in {pid for _, pid, *_ in sockets}, sockets  # its core worker
+        exposed = [socket for socket in sockets if not is_loopback(socket[2])]
+        assert not exposed, f"listening beyond loopback: {exposed}"
+        # Usage is reported by the dashboard head process (in Ray's minimal mode too).
+        assert not usage_lib.usage_stats_enabled()
+        checked = []
+        for process in processes[1:]:  # the driver's /proc environ is its initial one
+            with contextlib.suppress(psutil.NoSuchProcess):
+                # Processes named ray::... overwrite their environ with their title.
+                if environment := process.environ():
+                    assert environment.get("RAY_USAGE_STATS_ENABLED") == "0", process.name()
+                    checked.append(" ".join(process.cmdline()))
+        assert any("dashboard.py" in command for command in checked), checked
+    finally:
+        ray.shutdown()
+
+
 def test_make_collector_and_validation():
     factory = functools.partial(GraspEnv)
     collector = ppo.make_collector(factory, CONFIG, workers=1)
@@ -134,6 +200,30 @@ def test_make_collector_and_validation():
         ppo.RayCollector(factory, CONFIG, num_workers=2, max_restarts=-1)
     with pytest.raises(ValueError, match="workers_list"):
         ppo.collection_throughput(factory, CONFIG, workers_list=(0,))
+    for key in ("address", "_node_ip_address", "include_dashboard", "dashboard_host"):
+        with pytest.raises(ValueError, match=f"may not set {key}: .* 127.0.0.1 only"):
+            start_local_ray(1, {key: "0.0.0.0"})
+        with pytest.raises(ValueError, match=key):  # checked before Ray starts
+            ppo.RayCollector(factory, CONFIG, num_workers=1, ray_init_kwargs={key: "0.0.0.0"})
+    assert not ray.is_initialized()
+
+
+def test_local_ray_that_would_listen_beyond_loopback_is_shut_down(monkeypatch):
+    """Should Ray stop honouring the single-machine switch, the start fails closed."""
+    if ray.is_initialized():
+        pytest.skip("Ray is already running in this process")
+    monkeypatch.setattr(distributed, "_loopback_node_address", contextlib.nullcontext)
+    try:
+        start_local_ray(num_cpus=1)
+    except RuntimeError as error:
+        assert "would listen on every interface; it was shut down" in str(error)
+        assert "--ray-address" in str(error)
+        assert not ray.is_initialized()
+    else:
+        address = ray.util.get_node_ip_address()
+        ray.shutdown()
+        assert is_loopback(address)
+        pytest.skip("this machine has no address but loopback")
 
 
 @pytest.mark.slow
@@ -149,6 +239,7 @@ def test_ray_collector_starts_and_stops_its_own_ray():
     local.close()
     collector = ppo.RayCollector(GraspEnv, config, num_workers=1)
     assert collector.owns_ray and ray.is_initialized()
+    assert is_loopback(ray.util.get_node_ip_address())
     assert_batches_equal(collector.collect(variables, 3), expected)
     collector.close()
     assert not ray.is_initialized()
@@ -162,13 +253,7 @@ def ray_instance():
     if ray.is_initialized():
         yield
         return
-    ray.init(
-        num_cpus=2,
-        include_dashboard=False,
-        log_to_driver=False,
-        logging_level="WARNING",
-        _system_config={"worker_niceness": 0},  # as RayCollector starts Ray (default 15)
-    )
+    start_local_ray(num_cpus=2)  # as RayCollector starts Ray
     yield
     ray.shutdown()
 
@@ -314,6 +399,11 @@ def test_train_with_ray_collector_equals_local_training(ray_collector, tmp_path)
 
     assert rows(ray_run) == rows(local_run)
     assert len(rows(ray_run)) == 2
+
+
+def test_local_ray_is_not_started_twice(ray_instance):
+    with pytest.raises(RuntimeError, match="already initialised"):
+        start_local_ray(num_cpus=1)
 
 
 def test_workers_that_cannot_be_placed_raise(ray_instance):

@@ -39,6 +39,10 @@ the same slots that collects them again for that batch, which, batches being fun
 ``(config.seed, batch_index)`` and the variables alone, gives the same result. At most
 ``max_restarts`` replacements per batch, then `CollectionError`.
 
+Without a ``ray_address`` the collector starts Ray itself (`start_local_ray`): every Ray
+process listens on 127.0.0.1 only, with no dashboard, metrics or usage stats. Joining a
+cluster is explicit (``ray_address``); docs/distributed.md says what that exposes.
+
 Ray is an optional dependency (``pip install grab_suite[ray]``); it is imported when a
 `RayCollector` is made.
 """
@@ -47,18 +51,21 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import importlib
+import ipaddress
 import itertools
 import logging
 import math
+import os
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
+import acme
 import dm_env
 import numpy as np
 import torch
 
-from grab_suite._acme import acme
 from grab_suite.agents.ppo.acting import (
     _ENV_STREAM,
     _NOISE_STREAM,
@@ -86,6 +93,7 @@ __all__ = [
     "collection_throughput",
     "make_collector",
     "split_slots",
+    "start_local_ray",
 ]
 
 _log = logging.getLogger(__name__)
@@ -94,6 +102,10 @@ _log = logging.getLogger(__name__)
 DEFAULT_MAX_RESTARTS = 3
 # How long RayCollector waits for its workers to build their environments.
 DEFAULT_START_TIMEOUT_S = 600.0
+# The only address a local Ray instance listens on.
+_LOOPBACK = "127.0.0.1"
+# Ray's switch for usage-stats reporting, read by each of its processes.
+_USAGE_STATS_VARIABLE = "RAY_USAGE_STATS_ENABLED"
 
 
 class CollectionError(RuntimeError):
@@ -343,22 +355,121 @@ class _Worker:
 def _init_ray(
     ray_address: str | None, num_cpus: int, ray_init_kwargs: Mapping[str, Any] | None
 ) -> bool:
-    """Connects to Ray unless already connected; True when this call started it."""
+    """Connects to Ray unless already connected; True when this call started it.
+
+    Without ``ray_address`` (or with Ray's ``"local"``) this starts a local instance
+    (`start_local_ray`), else it joins the cluster at ``ray_address``.
+    """
     ray = _import_ray()
     if ray.is_initialized():
         return False
+    if ray_address in (None, "local"):
+        start_local_ray(num_cpus, ray_init_kwargs)
+        return True
     kwargs: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
-    if ray_address is None:
-        # Ray runs its workers at niceness 15 by default; collection is the workload, so
-        # it runs at the priority a LocalCollector would have (0).
-        kwargs.update(
-            num_cpus=num_cpus, include_dashboard=False, _system_config={"worker_niceness": 0}
-        )
-    else:
-        kwargs["address"] = ray_address
-    kwargs.update(ray_init_kwargs or {})
+    kwargs.update(ray_init_kwargs or {}, address=ray_address)
     ray.init(**kwargs)
     return True
+
+
+# ray.init arguments a local instance fixes: they decide what it exposes and where it runs.
+_LOCAL_ONLY_KEYS = ("address", "_node_ip_address", "include_dashboard", "dashboard_host")
+
+
+def _is_loopback(host: str) -> bool:
+    """Whether ``host`` is a loopback address (127.0.0.0/8, ::1, ::ffff:127.x.x.x)."""
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:  # a host name: not known to be loopback
+        return False
+    if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is not None:
+        address = address.ipv4_mapped
+    return address.is_loopback
+
+
+@contextlib.contextmanager
+def _loopback_node_address() -> Iterator[None]:
+    """Makes `ray.init` give the node 127.0.0.1 as its address, as it does on macOS and
+    Windows (Ray's single-machine mode, ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``).
+
+    Ray's servers (GCS, raylet, workers, agents) listen on 127.0.0.1 only when that is the
+    node's address; elsewhere on all interfaces. ``ray.init`` replaces a loopback
+    ``_node_ip_address`` by the machine's outward address unless this switch, which Ray
+    reads from the environment only when it is imported, is off.
+    """
+    constants = importlib.import_module("ray._private.ray_constants")
+    saved = getattr(constants, "ENABLE_RAY_CLUSTER", True)
+    constants.ENABLE_RAY_CLUSTER = False
+    try:
+        yield
+    finally:
+        constants.ENABLE_RAY_CLUSTER = saved
+
+
+def start_local_ray(num_cpus: int, ray_init_kwargs: Mapping[str, Any] | None = None) -> None:
+    """Starts a Ray instance for this process that only this machine can reach.
+
+    Every Ray process (the GCS, the raylet, Ray's agents, the workers and this process's
+    own Ray server) listens on 127.0.0.1 only. No dashboard, no metrics collection, and
+    no usage-stats reporting (``RAY_USAGE_STATS_ENABLED=0`` is set in this process's
+    environment, which Ray's processes inherit). It never joins a running cluster
+    (``address="local"``: neither ``RAY_ADDRESS`` nor a cluster from ``ray start`` is
+    used). Workers run at niceness 0 rather than Ray's 15, which on a busy machine starves
+    them; collection is the workload. Shut it down with ``ray.shutdown()``.
+
+    Args:
+      num_cpus: CPUs the instance offers.
+      ray_init_kwargs: extra `ray.init` arguments, overriding ``num_cpus`` and the
+        defaults ``log_to_driver=False`` and ``logging_level=WARNING``; a
+        ``_system_config`` is merged into ``{"worker_niceness": 0,
+        "enable_metrics_collection": False}``.
+
+    Raises:
+      ValueError: ``ray_init_kwargs`` sets one of ``address``, ``_node_ip_address``,
+        ``include_dashboard`` or ``dashboard_host``.
+      RuntimeError: Ray is already initialised in this process, or the instance did not
+        take 127.0.0.1 as its address (it is shut down again).
+    """
+    ray = _import_ray()
+    extra = dict(ray_init_kwargs or {})
+    fixed = sorted(set(extra) & set(_LOCAL_ONLY_KEYS))
+    if fixed:
+        raise ValueError(
+            f"ray_init_kwargs may not set {', '.join(fixed)}: a local Ray instance listens "
+            "on 127.0.0.1 only and has no dashboard. To use another Ray cluster, start it "
+            "yourself and pass its address (ray_address, or grab-suite train --ray-address)."
+        )
+    if ray.is_initialized():
+        raise RuntimeError(
+            "Ray is already initialised in this process; call ray.shutdown() before "
+            "starting a local instance, or use the running one"
+        )
+    system_config = {"worker_niceness": 0, "enable_metrics_collection": False}
+    system_config.update(extra.pop("_system_config", None) or {})
+    kwargs: dict[str, Any] = {
+        "num_cpus": num_cpus,
+        "log_to_driver": False,
+        "logging_level": logging.WARNING,
+    }
+    kwargs.update(extra)
+    kwargs.update(
+        address="local",
+        _node_ip_address=_LOOPBACK,
+        include_dashboard=False,
+        _system_config=system_config,
+    )
+    os.environ[_USAGE_STATS_VARIABLE] = "0"
+    with _loopback_node_address():
+        ray.init(**kwargs)
+    address = ray.util.get_node_ip_address()
+    if not _is_loopback(address):
+        ray.shutdown()
+        raise RuntimeError(
+            f"the local Ray instance took {address} as its address, so it would listen on "
+            f"every interface; it was shut down. This Ray version ({ray.__version__}) no "
+            "longer honours the single-machine switch: start a cluster bound to "
+            "127.0.0.1 yourself and pass its address (grab-suite train --ray-address)."
+        )
 
 
 class RayCollector:
@@ -374,9 +485,12 @@ class RayCollector:
       config: the run's config (``num_envs``, ``steps_per_env``, ``seed``, networks).
       num_workers: Ray actors, 1 to ``config.num_envs``; slots are split into
         contiguous blocks (`split_slots`).
-      ray_address: join this cluster (``ray.init(address=...)``); None starts a local
-        Ray instance with ``ceil(num_workers * worker_cpus)`` CPUs. Ignored when Ray is
-        already initialised in this process (that connection is used).
+      ray_address: join this cluster (``ray.init(address=...)``); its nodes then run
+        ``env_factory``, and whoever else can reach it can run code there too (see
+        docs/distributed.md). None (or ``"local"``) starts a local Ray instance with
+        ``ceil(num_workers * worker_cpus)`` CPUs that listens on 127.0.0.1 only
+        (`start_local_ray`). Ignored
+        when Ray is already initialised in this process (that connection is used).
       max_restarts: dead workers replaced per batch before `collect` raises
         `CollectionError`.
       recoverable_errors: exceptions from ``env.step`` that end an episode (see
@@ -388,13 +502,12 @@ class RayCollector:
       start_timeout_s: how long to wait for the workers to start (Ray queues actors
         that do not fit the free CPUs); None waits forever.
       ray_init_kwargs: extra `ray.init` arguments, overriding the defaults
-        ``log_to_driver=False``, ``logging_level=WARNING`` and, for a local instance,
-        ``include_dashboard=False`` and ``_system_config={"worker_niceness": 0}`` (Ray
-        runs workers at niceness 15 otherwise, which on a busy machine starves them).
+        ``log_to_driver=False`` and ``logging_level=WARNING``; for a local instance see
+        `start_local_ray` (which refuses the arguments that would expose it).
 
     Raises:
-      ValueError: ``num_workers`` is not in ``[1, config.num_envs]``, or ``max_restarts``
-        is negative.
+      ValueError: ``num_workers`` is not in ``[1, config.num_envs]``, ``max_restarts``
+        is negative, or ``ray_init_kwargs`` would expose a local instance.
       CollectionError: a worker failed to start (e.g. ``env_factory`` raised) or did not
         start within ``start_timeout_s``.
     """
@@ -637,9 +750,10 @@ def collection_throughput(
     workers, runs ``batches`` iterations of a training loop (collect batch i with a fresh
     learner's variables, then `PPOLearner.learn` on it), timing collection and learning
     separately. Every collector starts from the same learner initialisation, so its
-    batches should equal the local ones (``identical_to_local``). Ray is started (with
-    ``ceil(max(workers_list) * worker_cpus)`` CPUs, and shut down at the end) unless it
-    is already initialised or ``ray_address`` names a cluster to join.
+    batches should equal the local ones (``identical_to_local``). A local Ray instance
+    is started (`start_local_ray`, with ``ceil(max(workers_list) * worker_cpus)`` CPUs,
+    and shut down at the end) unless Ray is already initialised or ``ray_address``
+    names a cluster to join.
 
     Args:
       env_factory, config: as for `RayCollector`.
