@@ -1,8 +1,9 @@
-"""The one-way flow: building blocks never import the pipeline's stages, even indirectly.
+"""How modules depend on each other: the one-way flow, and ``__all__`` as the import surface.
 
 Building blocks (the hand, props, observables, physics defaults, the writer,
-the action wrappers) sit below the stages that use them (data, synthesis,
-transfer, tasks, agents, analysis); a helper both need lives in the lower one.
+the reflex law, the action wrappers) sit below the stages that use them (data,
+synthesis, transfer, tasks, agents, analysis) and never import them, even
+indirectly; a helper both need lives in the lower one.
 """
 
 import ast
@@ -104,3 +105,45 @@ def test_importing_a_building_block_loads_no_stage(block):
         f"importing {block} loads the stage modules {loaded}; a building block must not "
         "depend on a stage, even indirectly. Move what both need into the lower module."
     )
+
+
+# Modules whose ``__all__`` must list every name the rest of the project imports from them.
+EXPORTING = (
+    "grab_suite.agents",
+    "grab_suite.agents.reflex",
+    "grab_suite.reflex_law",
+    "grab_suite.wrappers",
+)
+
+
+def _project_imports() -> list[tuple[str, int, str, str]]:
+    """(file, line, module, name) of every ``from grab_suite... import name`` in the project."""
+    found = []
+    for folder in ("grab_suite", "tasks", "tests", "benchmarks"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                if isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                    found += [
+                        (_shown(path), node.lineno, node.module, alias.name) for alias in node.names
+                    ]
+    return found
+
+
+@pytest.mark.parametrize("module", EXPORTING)
+def test_all_lists_what_the_project_imports(module):
+    exported = getattr(importlib.import_module(module), "__all__", None)
+    assert exported is not None, f"{module} has no __all__; list its public names in one"
+    missing = [
+        f"{path}:{line} imports {name}"
+        for path, line, source, name in _project_imports()
+        if source == module and name not in exported
+    ]
+    assert not missing, f"{module}.__all__ is {exported}; add the names: {'; '.join(missing)}"
+    # A package's __all__ may name its submodules, which it imports on demand.
+    undefined = [
+        n
+        for n in exported
+        if not hasattr(importlib.import_module(module), n)
+        and importlib.util.find_spec(f"{module}.{n}") is None
+    ]
+    assert not undefined, f"{module}.__all__ names {undefined}, which it does not define"
