@@ -1,6 +1,8 @@
-"""Composing new objects: a task from a convex mesh alone (issue 6)."""
+"""Composing new objects: a task from a convex mesh alone; the per-prop cache."""
 
-import os
+import json
+import pathlib
+import time
 
 import numpy as np
 import pytest
@@ -8,6 +10,7 @@ import trimesh
 from dm_control import composer
 from grab_suite.tasks import make_task
 
+from grab_suite import physics_defaults
 from grab_suite.data import episode as episode_format
 from grab_suite.data import synthetic
 from grab_suite.data.episode import OBJECT_NAMES
@@ -19,7 +22,7 @@ from grab_suite.data.synthetic import (
 )
 from grab_suite.entities import Cube, MeshProp, Sphere, make_prop
 from grab_suite.scene import PropSpec
-from grab_suite.transfer import is_usable, transfer_episode
+from grab_suite.transfer import TransferConfig, is_usable, transfer_episode, transfer_key
 
 # One subject and two intents keep a synthesis at about five seconds; for this
 # egg both of that subject's grasps transfer as usable.
@@ -99,15 +102,14 @@ def test_second_synthesis_comes_from_the_cache(egg_path, monkeypatch):
 def test_corrupt_cache_entry_is_regenerated_with_a_warning(egg_path, cache_root):
     prop = MeshProp.from_file(egg_path)
     first = synthesize_for_prop(prop, **SYNTHESIS)
-    (entry,) = [d for d in os.listdir(os.path.join(cache_root, "props")) if d.startswith("egg-")]
-    files = os.path.join(cache_root, "props", entry, "episodes")
-    victim = os.path.join(files, sorted(os.listdir(files))[0])
-    with open(victim, "wb") as f:
-        f.write(b"not an npz file")
-    with pytest.warns(RuntimeWarning, match="unreadable"):
+    (entry,) = (pathlib.Path(cache_root) / "props").glob("egg-*")
+    victim = sorted(entry.rglob("*.npz"))[0]
+    victim.write_bytes(b"not an npz file")
+    with pytest.warns(RuntimeWarning, match="unusable"):
         again = synthesize_for_prop(prop, **SYNTHESIS)
     assert len(again) == len(first) and all(a == b for a, b in zip(first, again))
-    episode_format.load_episode(victim)  # rewritten whole
+    for file in entry.rglob("*.npz"):  # rewritten whole
+        episode_format.load_episode(file)
 
 
 def test_prop_without_a_usable_grasp_is_a_clear_error():
@@ -157,3 +159,144 @@ def test_transfer_of_a_custom_prop_needs_the_prop(egg_path):
         transfer_episode(episode)
     with pytest.raises(ValueError, match="prop given is 'sphere'"):
         transfer_episode(episode, prop=Sphere(0.05))
+
+
+# -- the cache: tampered and malformed entries -------------------------------
+
+
+@pytest.fixture
+def stored_episodes():
+    """Two usable episodes relabelled as the egg's (shipped ones: no synthesis)."""
+    tkey = transfer_key(TransferConfig(), physics_defaults.DEFAULT)
+    shipped = episode_format.load_episodes(
+        episode_format.embedded_episodes_dir(), objects=["sphere_medium"]
+    )
+    shipped = [e for e in shipped if is_usable(e)][:2]
+    return [
+        e.replace(
+            id=e.id.replace("sphere_medium", "egg"),
+            object_name="egg",
+            source="stand_in",
+            transfer_key=tkey,
+        )
+        for e in shipped
+    ]
+
+
+@pytest.fixture
+def counted_synthesis(monkeypatch, stored_episodes):
+    """Synthesis and transfer replaced by ``stored_episodes``; counts the syntheses."""
+    calls = []
+
+    def synthesize(*args, **kwargs):
+        calls.append(1)
+        return list(stored_episodes), ["syn_s1_egg_pass: no grasp found"]
+
+    monkeypatch.setattr(synthetic, "synthesize_episodes", synthesize)
+    monkeypatch.setattr(synthetic, "transfer_episodes", lambda episodes, *a, **k: episodes)
+    return calls
+
+
+def _entry(root) -> pathlib.Path:
+    (entry,) = (pathlib.Path(root) / "props").glob("egg-*")
+    return entry
+
+
+def _store_and_reload(prop, root, calls, damage):
+    """Stores the egg's entry, applies ``damage`` to it, then reads it back."""
+    first = synthesize_for_prop(prop, cache=root, **SYNTHESIS)
+    assert len(calls) == 1
+    damage(_entry(root))
+    with pytest.warns(RuntimeWarning, match=r"cache entry .*egg-.*regenerating"):
+        again = synthesize_for_prop(prop, cache=root, **SYNTHESIS)
+    assert len(calls) == 2, "the damaged entry was not rebuilt"
+    assert again == first
+    # The rebuilt entry is whole again: read without a warning or a synthesis.
+    assert synthesize_for_prop(prop, cache=root, **SYNTHESIS) == first and len(calls) == 2
+    return first
+
+
+def test_a_tampered_episode_file_is_detected_and_rebuilt(
+    egg_path, tmp_path, counted_synthesis, stored_episodes
+):
+    prop = MeshProp.from_file(egg_path)
+
+    def tamper(entry):
+        # A well-formed episode file with other contents: only a digest tells.
+        victim = sorted(entry.rglob("*.npz"))[0]
+        episode = episode_format.load_episode(victim)
+        episode_format.save_episode(victim, episode.replace(fit_error_mm=episode.fit_error_mm + 1))
+
+    first = _store_and_reload(prop, tmp_path, counted_synthesis, tamper)
+    assert first == stored_episodes
+    # The altered copy is gone: the entry holds its record and one episode directory.
+    assert len([p for p in _entry(tmp_path).iterdir() if p.is_dir()]) == 1
+
+
+def _edit_manifest(edit):
+    def damage(entry):
+        (manifest,) = entry.rglob("manifest.json")
+        data = json.loads(manifest.read_text())
+        edit(data)
+        manifest.write_text(json.dumps(data))
+
+    return damage
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [
+        _edit_manifest(lambda m: m.update(report=["not", "an", "object"])),
+        _edit_manifest(lambda m: m["report"].update(failed="not a list")),
+        _edit_manifest(lambda m: m.update(n_episodes="two")),
+        lambda entry: (entry / "entry.json").write_text("[1, 2]"),
+        lambda entry: (entry / "entry.json").write_text('{"files": "everything"}'),
+    ],
+    ids=["report-list", "failed-string", "count-string", "record-list", "record-shape"],
+)
+def test_a_malformed_cache_entry_is_rebuilt_with_a_warning(
+    egg_path, tmp_path, counted_synthesis, damage
+):
+    _store_and_reload(MeshProp.from_file(egg_path), tmp_path, counted_synthesis, damage)
+
+
+def test_no_cache_key_is_computed_without_a_cache(egg_path, counted_synthesis, monkeypatch):
+    def no_key(*args, **kwargs):
+        raise AssertionError("a cache key was computed with cache=False")
+
+    monkeypatch.setattr(synthetic, "_cache_key", no_key)
+    assert synthesize_for_prop(MeshProp.from_file(egg_path), **{**SYNTHESIS, "cache": False})
+
+
+# -- the cache key: the mesh, not its MJCF text --------------------------------
+
+
+def _key(prop, transfer=TransferConfig()):
+    spec = prop if isinstance(prop, PropSpec) else PropSpec.of(prop)
+    config = synthetic.SyntheticConfig(n_subjects=1, objects=(spec.name,), intents=("lift",))
+    subjects = synthetic.make_subjects(config)
+    return synthetic._cache_key(spec, config, subjects, transfer_key(transfer))
+
+
+@pytest.mark.slow  # about 10 s, most of it building the prop and its MJCF text
+def test_the_cache_key_of_a_very_fine_mesh_is_quick():
+    # 163842 vertices: its MJCF text (17 MB) is past what lxml parses by default.
+    mesh = trimesh.creation.icosphere(subdivisions=7, radius=0.035)
+    spec = PropSpec.of(MeshProp(mesh, name="fine_sphere"))
+    start = time.perf_counter()
+    key = _key(spec)
+    assert time.perf_counter() - start < 5.0
+    assert len(key) == 64 and key == _key(spec)
+
+
+def test_the_cache_key_follows_the_mesh_and_mass_not_the_contact_values():
+    mesh = _egg(n=60)
+    key = _key(MeshProp(mesh, name="egg"))
+    assert _key(MeshProp(mesh.copy(), name="egg")) == key
+    custom = physics_defaults.PhysicsParameters(friction=(0.5, 0.01, 0.0001))
+    assert _key(MeshProp(mesh, name="egg", params=custom)) == key  # the scenes set their own
+    moved = mesh.copy()
+    moved.vertices[0] *= 1.0 + 1e-12
+    assert _key(MeshProp(moved, name="egg")) != key
+    assert _key(MeshProp(mesh, name="egg", mass=0.2)) != key
+    assert _key(MeshProp(mesh, name="egg"), TransferConfig(overgrip=1.3)) != key

@@ -40,15 +40,17 @@ with default parameters) is treated as that object, so its episodes are
 those of the shipped set.
 
 **Cache.** ``synthesize_for_prop`` keeps its result (every attempted episode,
-transferred, and the synthesis failures) in an episode directory under
-``$GRAB_SUITE_CACHE`` (default ``$XDG_CACHE_HOME/grab_suite`` or
-``~/.cache/grab_suite``), in ``props/<name>-<key>``. The key hashes the prop's
-MJCF model (mesh, mass and inertia included; contact values normalised, as
-the scenes and the task set their own), the
-generator configuration, the subjects' skeleton, the transfer key and
-``CACHE_VERSION``. An entry is written into a temporary directory and renamed
-into place, so readers see a whole entry or none; an entry that cannot be
-read is regenerated with a warning.
+transferred, and the synthesis failures) under ``$GRAB_SUITE_CACHE`` (default
+``$XDG_CACHE_HOME/grab_suite`` or ``~/.cache/grab_suite``), in
+``props/<name>-<key>``. The key hashes the prop's geometry and mass as
+numbers (mesh vertices and faces, sizes, mass and inertia; not the prop's
+contact values, which the scenes and the task replace with their own), the
+generator configuration, the subjects' skeletons, the transfer key (the
+contact parameters used) and ``CACHE_VERSION``. An entry is an episode
+directory ``data-<id>/`` plus ``entry.json``, written last (through
+``grab_suite.fileio``), which names that directory and records the SHA-256 of
+each of its files: readers see a whole entry or none, and an entry that is
+unreadable, malformed or altered is regenerated with a warning.
 """
 
 from __future__ import annotations
@@ -59,9 +61,11 @@ import hashlib
 import json
 import logging
 import os
+import re
 import shutil
-import tempfile
+import uuid
 import warnings
+import xml.etree.ElementTree as ET
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -77,6 +81,7 @@ from grab_suite.data.episode import (
     INTENTS,
     OBJECT_NAMES,
     Episode,
+    is_file_name,
     load_episodes,
     read_manifest,
     write_episode_dir,
@@ -86,6 +91,7 @@ from grab_suite.data.trajectory import WristTrajectory
 from grab_suite.entities import FINGERS, PROP_SIZES, PROP_TYPES, HandSkeleton, Prop, make_prop
 from grab_suite.entities.kinematics import forward_kinematics, joint_ranges
 from grab_suite.entities.skeleton import KEYPOINT_NAMES
+from grab_suite.fileio import write_json
 from grab_suite.geometry import min_geom_distance, rotation_aligning, wxyz, xyzw
 from grab_suite.scene import GraspScene, PropSpec
 from grab_suite.transfer.force_closure import (
@@ -192,8 +198,10 @@ _BISECTIONS = 24
 # Environment variable naming the cache root of ``synthesize_for_prop``.
 CACHE_ENV_VAR = "GRAB_SUITE_CACHE"
 # Version of the cached result: part of every cache key, raised whenever the
-# generator or this module's use of transfer changes what a prop's episodes are.
-CACHE_VERSION = 1
+# generator or this module's use of transfer changes what a prop's episodes
+# are, or the key or the entry's layout changes (2: key from the prop's
+# numbers, entry.json with file digests).
+CACHE_VERSION = 2
 # Subjects per prop in ``synthesize_for_prop``: two (a woman and a man of
 # ``make_subjects``) x the four GRAB intents, eight attempts, of which about
 # half transfer as usable grasps for a medium object (the shipped set's yield
@@ -1032,6 +1040,40 @@ def _subject_of(skeleton: HandSkeleton) -> Subject:
     return Subject(skeleton.name, "unspecified", length, breadth, skeleton)
 
 
+# The geom attributes ``physics_defaults.apply_contact`` writes: the scenes and
+# the task replace a prop's own values with theirs, so they are not in the key.
+_CONTACT_ATTRIBUTES = frozenset(("condim", "friction", "solimp", "solref"))
+
+
+def _prop_digest(spec: PropSpec) -> str:
+    """SHA-256 of what shapes a prop's grasps: its geometry, mass and inertia.
+
+    Every numeric MJCF attribute (mesh vertices and faces, geom sizes,
+    masses, inertias, poses) is hashed as float64 bytes, so the digest is
+    that of the numbers, not of their text; asset files are hashed as bytes.
+    The prop's contact values (``_CONTACT_ATTRIBUTES``) are left out. The
+    text is read with the standard library's parser, which has no size limit
+    (a mesh of 160k vertices is 17 MB of MJCF), and no prop is rebuilt.
+    """
+    h = hashlib.sha256()
+    for part in (spec.name, spec.shape, spec.body, spec.geom):
+        h.update(part.encode() + b"\0")
+    for element in ET.fromstring(spec.xml).iter():
+        h.update(b"<" + element.tag.encode() + b"\0")
+        for name in sorted(element.attrib):
+            if element.tag == "geom" and name in _CONTACT_ATTRIBUTES:
+                continue
+            value = element.attrib[name]
+            try:
+                data = b"f" + np.array(value.split(), dtype=np.float64).tobytes()
+            except ValueError:  # a name, a type or a reference
+                data = b"s" + value.encode()
+            h.update(name.encode() + b"=" + data + b"\0")
+    for file in sorted(spec.assets):
+        h.update(file.encode() + b"\0" + hashlib.sha256(spec.assets[file]).digest())
+    return h.hexdigest()
+
+
 def _cache_key(
     target: str | PropSpec,
     config: SyntheticConfig,
@@ -1039,15 +1081,9 @@ def _cache_key(
     key: str,
 ) -> str:
     """SHA-256 of everything that shapes ``synthesize_for_prop``'s result."""
-    if isinstance(target, str):
-        prop = target
-    else:
-        # Contact values are overwritten by the scenes' (and the task's), so
-        # they are normalised out: the same mesh hashes the same.
-        prop = PropSpec.of(target.build(physics_defaults.DEFAULT)).digest()
     payload = {
         "version": CACHE_VERSION,
-        "prop": prop,
+        "prop": target if isinstance(target, str) else _prop_digest(target),
         "config": _config_metadata(config),
         "subjects": [
             [s.id, s.gender, s.hand_length_mm, s.hand_breadth_mm, _skeleton_digest(s.skeleton)]
@@ -1058,28 +1094,116 @@ def _cache_key(
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 
-def _load_cached(path: str, key: str, tkey: str) -> tuple[list[Episode], list[str]] | None:
-    """A cache entry's episodes and failures; None (with a warning if broken) if unusable."""
-    if not os.path.isdir(path):
-        return None
+# A cache entry: an episode directory named by the entry's record, written last.
+_ENTRY_RECORD = "entry.json"
+_DATA_PREFIX = "data-"
+_SHA256_HEX = re.compile(r"[0-9a-f]{64}")
+
+
+class _BrokenEntry(ValueError):
+    """A cache entry that is malformed, incomplete or altered."""
+
+
+def _sha256_file(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _digests(folder: str) -> dict[str, str]:
+    """SHA-256 of every file under ``folder``, keyed by its relative path ('/'-separated)."""
+    digests = {}
+    for parent, _, names in os.walk(folder):
+        for name in names:
+            full = os.path.join(parent, name)
+            digests[os.path.relpath(full, folder).replace(os.sep, "/")] = _sha256_file(full)
+    return digests
+
+
+def _read_record(path: str, key: str) -> tuple[str, dict[str, str]]:
+    """The entry's data folder and file digests, from its record; _BrokenEntry if malformed."""
+    record_path = os.path.join(path, _ENTRY_RECORD)
     try:
-        manifest = read_manifest(path)
-        report = manifest["report"]
-        if report.get("cache_key") != key:
-            raise ValueError(f"its key is {report.get('cache_key')!r}, not {key!r}")
-        episodes = load_episodes(path)
+        with open(record_path, encoding="utf-8") as f:
+            record = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise _BrokenEntry(f"{record_path} is not valid JSON ({e})") from e
+    if not isinstance(record, dict):
+        raise _BrokenEntry(f"{record_path} holds a {type(record).__name__}, not an object")
+    if record.get("cache_version") != CACHE_VERSION or record.get("cache_key") != key:
+        raise _BrokenEntry(
+            f"{record_path} is for key {record.get('cache_key')!r} (version "
+            f"{record.get('cache_version')!r}), not {key!r} (version {CACHE_VERSION})"
+        )
+    folder, files = record.get("data"), record.get("files")
+    if not (isinstance(folder, str) and folder.startswith(_DATA_PREFIX) and is_file_name(folder)):
+        raise _BrokenEntry(
+            f"{record_path}: 'data' must name a {_DATA_PREFIX}* folder, got {folder!r}"
+        )
+    if not isinstance(files, dict) or "manifest.json" not in files:
+        raise _BrokenEntry(
+            f"{record_path}: 'files' must map each file, the manifest included, to its SHA-256"
+        )
+    for file, digest in files.items():
+        parts = file.split("/")
+        if not all(is_file_name(part) for part in parts) or not isinstance(digest, str):
+            raise _BrokenEntry(f"{record_path}: 'files' lists {file!r}: {digest!r}")
+        if not _SHA256_HEX.fullmatch(digest):
+            raise _BrokenEntry(f"{record_path}: 'files' gives {file!r} the digest {digest!r}")
+    return os.path.join(path, folder), files
+
+
+def _verified_manifest(folder: str, files: dict[str, str]) -> dict:
+    """The data folder's manifest, once every recorded file matches its digest."""
+    for file, digest in files.items():
+        actual = _sha256_file(os.path.join(folder, *file.split("/")))
+        if actual != digest:
+            raise _BrokenEntry(
+                f"{file} was changed after it was stored (SHA-256 {actual[:12]}..., recorded "
+                f"{digest[:12]}...)"
+            )
+    manifest = read_manifest(folder)
+    unrecorded = [
+        e["file"]
+        for e in manifest["episodes"]
+        if os.path.normpath(e["file"]).replace(os.sep, "/") not in files
+    ]
+    if unrecorded:
+        raise _BrokenEntry(f"its manifest lists files without a recorded digest: {unrecorded[:3]}")
+    report = manifest.get("report")
+    if not isinstance(report, dict):
+        raise _BrokenEntry(f"its manifest's 'report' is a {type(report).__name__}, not an object")
+    failed = report.get("failed")
+    if not (isinstance(failed, list) and all(isinstance(f, str) for f in failed)):
+        raise _BrokenEntry(
+            f"its manifest's report.failed must be a list of strings, got {failed!r}"
+        )
+    if not isinstance(manifest.get("n_episodes"), int):
+        raise _BrokenEntry(f"its manifest's n_episodes is {manifest.get('n_episodes')!r}")
+    return manifest
+
+
+def _load_cached(path: str, key: str, tkey: str) -> tuple[list[Episode], list[str]] | None:
+    """A cache entry's episodes and failures; None if absent, with a warning if unusable."""
+    if not os.path.isfile(os.path.join(path, _ENTRY_RECORD)):
+        return None  # nothing stored yet (or a write that did not finish)
+    try:
+        folder, files = _read_record(path, key)
+        manifest = _verified_manifest(folder, files)
+        episodes = load_episodes(folder)
         if len(episodes) != manifest["n_episodes"]:
-            raise ValueError(
+            raise _BrokenEntry(
                 f"it has {len(episodes)} episodes but its manifest lists {manifest['n_episodes']}"
             )
         stale = [e.id for e in episodes if e.transfer_key != tkey]
         if stale:
-            raise ValueError(f"episodes {stale[:3]} were not transferred with key {tkey}")
-        failures = [str(f) for f in report["failed"]]
+            raise _BrokenEntry(f"episodes {stale[:3]} were not transferred with key {tkey}")
+        failures = list(manifest["report"]["failed"])
     except (OSError, ValueError, KeyError, TypeError) as e:  # EpisodeFormatError is a ValueError
         warnings.warn(
-            f"grab_suite cache entry {path} is unreadable ({type(e).__name__}: {e}); "
-            f"regenerating it",
+            f"grab_suite cache entry {path} is unusable ({type(e).__name__}: {e}); regenerating it",
             RuntimeWarning,
             stacklevel=3,
         )
@@ -1087,32 +1211,54 @@ def _load_cached(path: str, key: str, tkey: str) -> tuple[list[Episode], list[st
     return episodes, failures
 
 
+def _recorded_folder(path: str) -> str | None:
+    """The data folder the entry's record names, if it names one (even if otherwise broken)."""
+    try:
+        with open(os.path.join(path, _ENTRY_RECORD), encoding="utf-8") as f:
+            folder = json.load(f).get("data")
+    except (OSError, ValueError, AttributeError):  # absent, not JSON, not an object
+        return None
+    if isinstance(folder, str) and folder.startswith(_DATA_PREFIX) and is_file_name(folder):
+        return os.path.join(path, folder)
+    return None
+
+
 def _store_cached(
     path: str, episodes: Sequence[Episode], failures: Sequence[str], report: dict
 ) -> None:
-    """Writes an entry into a temporary directory, then renames it into place."""
-    parent = os.path.dirname(path)
+    """Writes an entry: its episode directory, then the record naming it (atomically).
+
+    The folder of the entry being replaced (a broken one) is removed
+    afterwards. If another process stored a whole entry meanwhile, theirs
+    stands. A failure to write is a warning: the episodes are still returned.
+    """
+    key = report["cache_key"]
+    previous = _recorded_folder(path)
+    folder = os.path.join(path, f"{_DATA_PREFIX}{uuid.uuid4().hex[:12]}")
     try:
-        os.makedirs(parent, exist_ok=True)
-        tmp = tempfile.mkdtemp(dir=parent, prefix=".tmp-")
-    except OSError as e:
-        warnings.warn(f"cannot write the grab_suite cache in {parent}: {e}", stacklevel=3)
-        return
-    try:
-        write_episode_dir(tmp, episodes, report={**report, "failed": list(failures)})
-        if os.path.isdir(path):
-            shutil.rmtree(path, ignore_errors=True)  # a broken entry being replaced
-        try:
-            os.rename(tmp, path)
-        except OSError:
-            if not os.path.isdir(path):
-                raise
-            # Another process stored the same entry first; theirs stands.
-    except OSError as e:
+        os.makedirs(folder)
+        write_episode_dir(folder, episodes, report={**report, "failed": list(failures)})
+        files = _digests(folder)
+        if _recorded_folder(path) != previous:
+            try:  # another process stored this entry meanwhile; if it is whole, it stands
+                _verified_manifest(*_read_record(path, key))
+                shutil.rmtree(folder, ignore_errors=True)
+                return
+            except (OSError, ValueError, KeyError, TypeError):
+                pass
+        record = {
+            "cache_key": key,
+            "cache_version": CACHE_VERSION,
+            "data": os.path.basename(folder),
+            "files": files,
+        }
+        write_json(os.path.join(path, _ENTRY_RECORD), record)
+    except (OSError, ValueError) as e:
         warnings.warn(f"cannot write the grab_suite cache entry {path}: {e}", stacklevel=3)
-    finally:
-        if os.path.isdir(tmp):
-            shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(folder, ignore_errors=True)
+        return
+    if previous is not None:
+        shutil.rmtree(previous, ignore_errors=True)  # the broken entry just replaced
 
 
 def synthesize_for_prop(
@@ -1174,12 +1320,12 @@ def synthesize_for_prop(
     )
     subjects = make_subjects(config) if skeleton is None else [_subject_of(skeleton)]
     tkey = transfer_key(transfer_config, params)
-    key = _cache_key(target, config, subjects, tkey)
-    path = None
-    if cache is not False:
+    path = key = None
+    if cache is not False:  # without a cache, no key is needed
+        key = _cache_key(target, config, subjects, tkey)
         root = cache_dir() if cache is True else os.fspath(cache)
         path = os.path.join(root, "props", f"{spec.name}-{key[:20]}")
-    cached = _load_cached(path, key, tkey) if path is not None else None
+    cached = _load_cached(path, key, tkey) if path is not None and key is not None else None
     if cached is not None:
         log.info("prop %r: %d cached episodes from %s", spec.name, len(cached[0]), path)
         episodes, failures = cached
@@ -1196,7 +1342,7 @@ def synthesize_for_prop(
             progress=progress,
             props=None if isinstance(target, str) else target,
         )
-        if path is not None:
+        if path is not None and key is not None:
             report = {
                 "cache_key": key,
                 "cache_version": CACHE_VERSION,
