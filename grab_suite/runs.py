@@ -25,9 +25,10 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import acme
 import dm_env
 
-from grab_suite._acme import acme
+from grab_suite import fileio
 from grab_suite.agents.ppo import (
     LocalCollector,
     PPOActor,
@@ -36,8 +37,8 @@ from grab_suite.agents.ppo import (
     get_config,
     load_policy,
 )
+from grab_suite.agents.ppo.training import check_run_dir
 from grab_suite.agents.ppo.training import train as ppo_train
-from grab_suite.experiment import write_json_atomic
 from grab_suite.tasks import DEFAULT_SLIP_HORIZON
 from grab_suite.wrappers import FingerGripAction, ReflexGripAction
 
@@ -131,6 +132,51 @@ def load_run_spec(run: str | os.PathLike[str]) -> RunSpec:
         raise ValueError(f"{path}: invalid run description ({error})") from None
 
 
+def _saved_config(path: Path) -> PPOConfig:
+    try:
+        return PPOConfig.from_dict(json.loads(path.read_text()))
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{path}: not a PPOConfig ({error})") from None
+
+
+def _resumed_config(out: Path, spec: RunSpec, overrides: Mapping[str, Any]) -> PPOConfig | None:
+    """The config of the run in ``out`` (None: it has none yet), checked against a resume.
+
+    Raises:
+      ValueError: ``spec`` or ``overrides`` differ from what the run was trained with.
+    """
+    run_file = out / _RUN_FILE
+    if run_file.exists():
+        previous = load_run_spec(out)
+        if previous != spec:
+            changed = [
+                f"{field.name}={getattr(previous, field.name)!r} "
+                f"(given {getattr(spec, field.name)!r})"
+                for field in dataclasses.fields(RunSpec)
+                if getattr(previous, field.name) != getattr(spec, field.name)
+            ]
+            raise ValueError(
+                f"{run_file}: the run was trained with {', '.join(changed)}; resume it on "
+                "its own task or train into a new folder"
+            )
+    config_file = out / "config.json"
+    if not config_file.exists():
+        return None
+    saved = _saved_config(config_file)
+    wanted = PPOConfig.from_dict({**saved.to_dict(), **overrides})
+    changed = [
+        f"{key}={getattr(saved, key)!r} (given {getattr(wanted, key)!r})"
+        for key in overrides
+        if getattr(saved, key) != getattr(wanted, key)
+    ]
+    if changed:
+        raise ValueError(
+            f"{config_file}: the run was trained with {', '.join(changed)}; resume it "
+            "without those settings or train into a new folder"
+        )
+    return saved
+
+
 def train_run(
     out: str | os.PathLike[str],
     spec: RunSpec,
@@ -145,34 +191,41 @@ def train_run(
 ) -> Path:
     """Trains PPO on a run's task; returns the run directory.
 
+    Everything is checked before anything is written: a refused run leaves ``out``
+    as it was.
+
     Args:
       out: The run directory.
       spec: The task and config (written to ``run.json``).
-      num_batches: Total batches (default: the config's).
+      num_batches: Total batches (default: a resumed run's own target, else the
+        config's). A ``num_batches`` config override counts as this.
       workers: Ray workers collecting rollouts (1: in this process).
       ray_address: Join this Ray cluster instead of starting a local one.
-      resume: Continue the run in ``out`` exactly where its last checkpoint left it.
+      resume: Continue the run in ``out`` exactly where its last checkpoint left it,
+        with its own config; ``spec``, ``seed`` and ``config_overrides`` must agree
+        with what it was trained with.
       progress: Show a progress bar.
       seed: The config's seed (default: the config's).
       config_overrides: More ``PPOConfig`` fields.
+
+    Raises:
+      FileExistsError: ``out`` holds a run and ``resume`` is False.
+      ValueError: resuming with a different spec or config.
     """
     out = Path(out)
     if seed is not None:
         config_overrides["seed"] = seed
+    if "num_batches" in config_overrides:
+        target = config_overrides.pop("num_batches")
+        if num_batches is not None and num_batches != target:
+            raise ValueError(f"num_batches is given twice: {num_batches} and {target}")
+        num_batches = target
     config = get_config(spec.config, **config_overrides)
-    config_file = out / "config.json"
-    if resume and config_file.exists():
-        # The run's own config (with whatever it was started with), unless
-        # overrides are given again, which must then agree with it.
-        saved = PPOConfig.from_dict(json.loads(config_file.read_text()))
-        if not config_overrides:
-            config = saved
-    run_file = out / _RUN_FILE
-    if resume and run_file.exists():
-        previous = load_run_spec(out)
-        if previous != spec:
-            raise ValueError(f"{run_file}: the run was trained on {previous}, not {spec}")
-    write_json_atomic(run_file, dataclasses.asdict(spec))
+    saved = _resumed_config(out, spec, config_overrides) if resume else None
+    if saved is not None:
+        config = saved
+    config = check_run_dir(out, config, num_batches=num_batches, resume=resume)
+    fileio.write_json(out / _RUN_FILE, dataclasses.asdict(spec))
     factory = functools.partial(make_env, spec)
     if workers <= 1 and ray_address is None:
         collector = LocalCollector(factory, config)
@@ -185,7 +238,7 @@ def train_run(
             None,
             config,
             out,
-            num_batches=num_batches,
+            num_batches=config.num_batches,
             collector=collector,
             resume=resume,
             progress=progress,
@@ -287,8 +340,6 @@ def export_policy(
     training curves (``metrics.csv``). ``evaluation`` (e.g. the headline
     figures it was shipped with) is written to ``shipped_evaluation.json``.
     """
-    import shutil
-
     import torch
 
     run, dest = Path(run), Path(dest)
@@ -301,15 +352,12 @@ def export_policy(
         "learner": {"networks": state["learner"]["networks"]},
         "exported_from": f"{run.name}/{source.name}",
     }
-    (dest / "checkpoints").mkdir(parents=True, exist_ok=True)
-    tmp = dest / "checkpoints" / f".latest.pt.tmp{os.getpid()}"
-    torch.save(slim, tmp)
-    os.replace(tmp, dest / "checkpoints" / "latest.pt")
+    fileio.write_with(dest / "checkpoints" / "latest.pt", lambda file: torch.save(slim, file))
     for name in (_RUN_FILE, "config.json", "metrics.csv"):
         if (run / name).exists():
-            shutil.copyfile(run / name, dest / name)
+            fileio.write_bytes(dest / name, (run / name).read_bytes())
     if evaluation is not None:
-        write_json_atomic(dest / "shipped_evaluation.json", evaluation)
+        fileio.write_json(dest / "shipped_evaluation.json", evaluation)
     return dest
 
 

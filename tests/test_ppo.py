@@ -2,10 +2,16 @@
 start, exact resume, and learning dm_control's cartpole balance."""
 
 import csv
+import dataclasses
+import errno
 import itertools
+import logging
 import math
+import os
 import time
+from pathlib import Path
 
+import acme
 import dm_env
 import numpy as np
 import pytest
@@ -14,7 +20,6 @@ from dm_control import composer, suite
 from dm_control.rl import control
 from dm_env import specs
 
-from grab_suite._acme import acme
 from grab_suite.agents.ppo import (
     CONFIGS,
     METRICS,
@@ -450,7 +455,7 @@ def test_exact_resume(tmp_path):
 
     a, _ = load_policy(whole)
     b, loaded_config = load_policy(split / "checkpoints" / "ckpt_00004.pt")
-    assert loaded_config == config
+    assert loaded_config == dataclasses.replace(config, num_batches=4)  # the run's target
     state_a, state_b = a.state_dict(), b.state_dict()
     assert state_a.keys() == state_b.keys()
     for key in state_a:
@@ -469,6 +474,91 @@ def test_exact_resume(tmp_path):
         "latest.pt",
     ]
     assert any((whole / "tensorboard").iterdir())
+
+
+def _checkpoint_names(run_dir):
+    return sorted(p.name for p in (run_dir / "checkpoints").iterdir())
+
+
+def _assert_same_networks(run_a, run_b):
+    a, b = load_policy(run_a)[0].state_dict(), load_policy(run_b)[0].state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_full_disk_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
+    config = get_config("quick", batch_size=256, checkpoint_every=1)
+    whole, run = tmp_path / "whole", tmp_path / "run"
+    train(FakeEnv, config, whole, num_batches=2, progress=False)
+    save = torch.save
+
+    def fills_the_disk(obj, file):  # the second checkpoint is cut short by a full disk
+        if not (run / "checkpoints" / "ckpt_00001.pt").exists():
+            return save(obj, file)
+        half = b"PK\x03\x04 half a checkpoint"
+        if isinstance(file, str | os.PathLike):
+            Path(file).write_bytes(half)
+        else:
+            file.write(half)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", fills_the_disk)
+    with pytest.raises(OSError, match="ckpt_00002.pt") as error:
+        train(FakeEnv, config, run, num_batches=2, progress=False)
+    assert error.value.errno == errno.ENOSPC
+    assert _checkpoint_names(run) == ["ckpt_00001.pt", "latest.pt"]  # no temporary file
+    state = torch.load(run / "checkpoints" / "latest.pt", weights_only=True)
+    assert state["learner"]["num_learned_batches"] == 1
+    monkeypatch.setattr(torch, "save", save)
+    train(FakeEnv, config, run, resume=True, progress=False)  # once there is room again
+    _assert_same_networks(whole, run)
+    assert _rows(run) == _rows(whole)
+
+
+def test_resume_falls_back_to_the_newest_intact_checkpoint(tmp_path, caplog):
+    config = get_config("quick", batch_size=256, checkpoint_every=1)
+    whole, run = tmp_path / "whole", tmp_path / "run"
+    train(FakeEnv, config, whole, num_batches=4, progress=False)
+    train(FakeEnv, config, run, num_batches=3, progress=False)
+    checkpoints = run / "checkpoints"
+    for name in ("latest.pt", "ckpt_00003.pt"):  # e.g. cut short by a crash outside fileio
+        data = (checkpoints / name).read_bytes()
+        (checkpoints / name).write_bytes(data[: len(data) // 2])
+    with caplog.at_level(logging.WARNING):
+        train(FakeEnv, config, run, num_batches=4, resume=True, progress=False)
+    assert f"{checkpoints / 'latest.pt'}: damaged" in caplog.text
+    assert f"{checkpoints / 'ckpt_00003.pt'}: damaged" in caplog.text
+    assert f"resuming from {checkpoints / 'ckpt_00002.pt'}" in caplog.text
+    _assert_same_networks(whole, run)
+    assert _rows(run) == _rows(whole)
+
+    for path in checkpoints.iterdir():
+        path.write_bytes(b"")
+    with pytest.raises(ValueError, match="no intact checkpoint.*latest.pt.*ckpt_00001.pt"):
+        train(FakeEnv, config, run, num_batches=5, resume=True, progress=False)
+
+
+def test_resume_keeps_the_runs_target(tmp_path):
+    config = get_config("quick", batch_size=256, checkpoint_every=1)  # num_batches=3
+
+    class PowerCut(LocalCollector):
+        def collect(self, variables, batch_index):
+            if batch_index == 2:
+                raise RuntimeError("power cut")
+            return super().collect(variables, batch_index)
+
+    collector = PowerCut(FakeEnv, config)
+    with pytest.raises(RuntimeError, match="power cut"):
+        train(None, config, tmp_path, num_batches=5, collector=collector, progress=False)
+    collector.close()
+    train(FakeEnv, config, tmp_path, resume=True, progress=False)
+    assert [row["batch"] for row in _rows(tmp_path)] == ["1", "2", "3", "4", "5"]
+    train(FakeEnv, config, tmp_path, num_batches=6, resume=True, progress=False)  # a new one
+    assert len(_rows(tmp_path)) == 6
+    with pytest.raises(ValueError, match="after 6 batches, past the target of 4"):
+        train(FakeEnv, config, tmp_path, num_batches=4, resume=True, progress=False)
+    assert len(_rows(tmp_path)) == 6
 
 
 # Learning.

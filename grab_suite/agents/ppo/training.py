@@ -2,36 +2,41 @@
 
 A run directory holds::
 
-    config.json                 the PPOConfig
+    config.json                 the PPOConfig; its num_batches is the run's target
     metrics.csv                 one row per batch, columns `CSV_COLUMNS`
     tensorboard/                the same scalars for TensorBoard
     checkpoints/ckpt_XXXXX.pt   after XXXXX batches (every config.checkpoint_every, and the last)
     checkpoints/latest.pt       a copy of the newest checkpoint
 
-Checkpoints are written atomically (temporary file, then `os.replace`) and load with
-``torch.load(weights_only=True)``. Because every batch is a function of
-``(config.seed, batch_index)`` and the learner's saved state (see `acting`), a run
-resumed from a checkpoint ends with the same parameters, bit for bit, as an
+Files are written through `grab_suite.fileio`, so a crash or a full disk leaves the
+previous version and no temporary file. Checkpoints load with
+``torch.load(weights_only=True)``; a resumed run starts from ``latest.pt`` or, if that
+is damaged, from the newest intact ``ckpt_XXXXX.pt``. Because every batch is a
+function of ``(config.seed, batch_index)`` and the learner's saved state (see
+`acting`), a resumed run ends with the same parameters, bit for bit, as an
 uninterrupted one.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
+import io
 import json
 import logging
 import os
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import dm_env
 import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
+from grab_suite import fileio
 from grab_suite.agents.ppo.acting import POLICY_VARIABLES, Collector
 from grab_suite.agents.ppo.builder import PPOBuilder
 from grab_suite.agents.ppo.config import PPOConfig
@@ -43,11 +48,14 @@ from grab_suite.agents.ppo.networks import (
     spec_to_dict,
 )
 
-__all__ = ["CSV_COLUMNS", "TIME_COLUMNS", "load_policy", "train"]
+__all__ = ["CSV_COLUMNS", "TIME_COLUMNS", "check_run_dir", "load_policy", "train"]
 
 _log = logging.getLogger(__name__)
 
 _CHECKPOINT_FORMAT = 1
+_CHECKPOINT_KEYS = ("format", "config", "spec", "learner")
+_LEARNER_KEYS = ("networks", "optimizer", "generator", "num_learned_batches")  # Learner.save
+_LATEST = "latest.pt"
 # Columns whose values are wall-clock measurements (the rest are reproducible).
 TIME_COLUMNS = ("collect_time_s", "learning_time_s", "steps_per_s")
 # metrics.csv columns: batch number (1-based), cumulative env steps, episode statistics
@@ -66,26 +74,170 @@ CSV_COLUMNS = (
 )
 
 
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    write(temporary)
-    os.replace(temporary, path)
+def _write(path: Path, write: Callable[[BinaryIO], Any]) -> None:
+    """`fileio.write_with`; an OSError that names no file (a full disk) is given ``path``."""
+    try:
+        fileio.write_with(path, write)
+    except OSError as error:
+        if error.filename is None:
+            error.filename = os.fspath(path)
+        raise
 
 
 def _write_checkpoint(directory: Path, state: dict[str, Any], num_batches: int) -> Path:
-    directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"ckpt_{num_batches:05d}.pt"
-    _atomic_write(path, lambda tmp: torch.save(state, tmp))
-    _atomic_write(directory / "latest.pt", lambda tmp: shutil.copyfile(path, tmp))
+    _write(path, lambda file: torch.save(state, file))
+
+    def copy(file: BinaryIO) -> None:
+        with path.open("rb") as source:
+            shutil.copyfileobj(source, file)
+
+    _write(directory / _LATEST, copy)
     return path
 
 
+def _read_checkpoint(path: Path, map_location: str | None = None) -> dict[str, Any]:
+    """A checkpoint's state; ValueError naming ``path`` if it is damaged or not one."""
+    try:
+        state = torch.load(path, weights_only=True, map_location=map_location)
+    except (FileNotFoundError, IsADirectoryError, PermissionError):
+        raise
+    except Exception as error:  # Cut short or corrupt: RuntimeError, EOFError, OSError(EINVAL)...
+        reason = str(error).split(". ")[0][:200]
+        kind = type(error).__name__
+        raise ValueError(
+            f"{path}: damaged or not a checkpoint ({f'{kind}: {reason}' if reason else kind})"
+        ) from None
+    if (
+        not isinstance(state, dict)
+        or state.get("format") != _CHECKPOINT_FORMAT
+        or any(key not in state for key in _CHECKPOINT_KEYS)
+        or not isinstance(state["learner"], dict)
+    ):
+        raise ValueError(f"{path}: not a PPO checkpoint of format {_CHECKPOINT_FORMAT}")
+    return state
+
+
+def _checkpoint_files(directory: Path) -> list[Path]:
+    """``latest.pt`` (if there), then ``ckpt_XXXXX.pt`` from the most batches down."""
+    numbered = []
+    for path in directory.glob("ckpt_*.pt"):
+        try:
+            numbered.append((int(path.stem.removeprefix("ckpt_")), path))
+        except ValueError:
+            continue
+    latest = directory / _LATEST
+    return ([latest] if latest.exists() else []) + [path for _, path in sorted(numbered)[::-1]]
+
+
+def _resume_state(directory: Path) -> tuple[Path, dict[str, Any]] | None:
+    """The first intact checkpoint of `_checkpoint_files` and its state (None: none there).
+
+    Damaged ones are skipped with a warning that names them and the one used.
+
+    Raises:
+      ValueError: there are checkpoints but none is intact.
+    """
+    damaged: list[str] = []
+    for path in _checkpoint_files(directory):
+        try:
+            state = _read_checkpoint(path)
+            missing = [key for key in _LEARNER_KEYS if key not in state["learner"]]
+            if missing:
+                raise ValueError(f"{path}: no learner {', '.join(missing)} to resume from")
+        except ValueError as error:
+            damaged.append(str(error))
+            continue
+        if damaged:
+            _log.warning("%s; resuming from %s instead", "; ".join(damaged), path)
+        return path, state
+    if damaged:
+        raise ValueError(
+            f"no intact checkpoint to resume from: {'; '.join(damaged)}. "
+            f"Remove {directory} to train from scratch"
+        )
+    return None
+
+
+def _read_config_dict(path: Path) -> dict[str, Any]:
+    try:
+        values = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(values, dict):
+        raise ValueError(f"{path}: not a PPOConfig (expected a JSON object)")
+    return values
+
+
+def check_run_dir(
+    out_dir: str | os.PathLike[str],
+    config: PPOConfig,
+    *,
+    num_batches: int | None = None,
+    resume: bool = False,
+) -> PPOConfig:
+    """The config `train` would run with in ``out_dir``; checks it without writing anything.
+
+    Its ``num_batches`` is the run's target: ``num_batches`` if given, else (resuming)
+    the run's own from ``config.json``, else ``config.num_batches``.
+
+    Raises:
+      FileExistsError: ``out_dir`` holds checkpoints and ``resume`` is False.
+      ValueError: resuming with a config that differs from the run's ``config.json``
+        in anything but ``num_batches``, or a target below 1.
+    """
+    out_dir = Path(out_dir)
+    if not resume and _checkpoint_files(out_dir / "checkpoints"):
+        raise FileExistsError(
+            f"{out_dir} already holds a training run (checkpoints/); resume it or train "
+            "into a new folder"
+        )
+    config_path = out_dir / "config.json"
+    if resume and config_path.exists():
+        previous, current = _read_config_dict(config_path), config.to_dict()
+        keys = (previous.keys() | current.keys()) - {"num_batches"}
+        changed = sorted(k for k in keys if previous.get(k) != current.get(k))
+        if changed:
+            details = ", ".join(
+                f"{k}={previous.get(k)!r} (given {current.get(k)!r})" for k in changed
+            )
+            raise ValueError(
+                f"{config_path}: the run was trained with {details}; resume it with its "
+                "own config or train into a new folder"
+            )
+        if num_batches is None:
+            num_batches = previous.get("num_batches")
+    if num_batches is None:
+        num_batches = config.num_batches
+    if num_batches < 1:
+        raise ValueError(f"num_batches must be >= 1, got {num_batches}")
+    return dataclasses.replace(config, num_batches=num_batches)
+
+
 def _read_rows(path: Path, before_batch: int) -> list[dict[str, str]]:
-    """Rows of an existing metrics.csv for batches 1..before_batch."""
+    """Complete rows of an existing metrics.csv for batches 1..before_batch."""
     if not path.exists():
         return []
+
+    def batch(row: dict[str, Any]) -> int | None:
+        if None in row or None in row.values():  # too many or too few fields
+            return None
+        try:
+            return int(row["batch"])
+        except (KeyError, ValueError):
+            return None
+
     with path.open(newline="") as file:
-        return [row for row in csv.DictReader(file) if int(row["batch"]) <= before_batch]
+        numbered = [(batch(row), row) for row in csv.DictReader(file)]
+    return [row for number, row in numbered if number is not None and number <= before_batch]
+
+
+def _csv_bytes(rows: Sequence[dict[str, Any]]) -> bytes:
+    text = io.StringIO(newline="")
+    table = csv.DictWriter(text, CSV_COLUMNS, extrasaction="ignore")
+    table.writeheader()
+    table.writerows(rows)
+    return text.getvalue().encode()
 
 
 def train(
@@ -106,12 +258,12 @@ def train(
         ``collector`` is given.
       config: the hyperparameters, written to ``config.json``.
       out_dir: the run directory (created).
-      num_batches: train until this many batches in total (default
-        ``config.num_batches``); with ``resume`` the count includes the resumed ones.
+      num_batches: train until this many batches in total, resumed ones included
+        (default: when resuming, the run's own target; else ``config.num_batches``).
       collector: collects the batches instead of a `LocalCollector` (closed by the
         caller, not here).
-      resume: continue from ``checkpoints/latest.pt`` (fresh start if there is none);
-        ``config`` must match the run's ``config.json``.
+      resume: continue from the newest intact checkpoint (fresh start if there is
+        none); ``config`` must match the run's ``config.json`` but for num_batches.
       progress: show a tqdm progress bar.
       torch_threads: torch's intra-op threads while training (restored afterwards);
         None leaves them alone. The networks are small: 1 is usually fastest, and on
@@ -119,27 +271,27 @@ def train(
 
     Raises:
       FileExistsError: ``out_dir`` holds checkpoints and ``resume`` is False.
-      ValueError: resuming with a config different from the run's, or neither
-        ``env_factory`` nor ``collector`` given.
+      ValueError: resuming with a config different from the run's, with a target
+        below the checkpoint's batches, from checkpoints none of which is intact, or
+        neither ``env_factory`` nor ``collector`` given.
     """
     if env_factory is None and collector is None:
         raise ValueError("train() needs an env_factory or a collector")
     out_dir = Path(out_dir)
     checkpoints = out_dir / "checkpoints"
-    latest = checkpoints / "latest.pt"
     config_path = out_dir / "config.json"
     metrics_path = out_dir / "metrics.csv"
-    total = config.num_batches if num_batches is None else num_batches
-    if not resume and latest.exists():
-        raise FileExistsError(f"{out_dir} already holds a run; pass resume=True or a new out_dir")
-    if resume and config_path.exists():
-        previous, current = json.loads(config_path.read_text()), config.to_dict()
-        if previous != current:
-            keys = previous.keys() | current.keys()
-            changed = sorted(k for k in keys if previous.get(k) != current.get(k))
-            raise ValueError(f"config differs from the run's config.json in: {', '.join(changed)}")
+    config = check_run_dir(out_dir, config, num_batches=num_batches, resume=resume)
+    total = config.num_batches
+    resumed = _resume_state(checkpoints) if resume else None
+    start = 0 if resumed is None else int(resumed[1]["learner"]["num_learned_batches"])
+    if start > total:
+        raise ValueError(
+            f"{resumed[0]} is after {start} batches, past the target of {total}; ask for "
+            f"at least {start}"
+        )
     out_dir.mkdir(parents=True, exist_ok=True)
-    _atomic_write(config_path, lambda tmp: tmp.write_text(json.dumps(config.to_dict(), indent=2)))
+    _write(config_path, lambda file: file.write(json.dumps(config.to_dict(), indent=2).encode()))
 
     builder = PPOBuilder(config)
     own_collector = collector is None
@@ -148,22 +300,14 @@ def train(
     spec = collector.environment_spec
     networks = builder.make_networks(spec)
     learner = builder.make_learner(networks)
-    if resume and latest.exists():
-        learner.restore(torch.load(latest, weights_only=True)["learner"])
-        _log.info("resuming %s after %d batches", out_dir, learner.num_learned_batches)
+    if resumed is not None:
+        learner.restore(resumed[1]["learner"])
+        _log.info("resuming %s after %d batches (%s)", out_dir, start, resumed[0].name)
     elif resume:
         _log.info("nothing to resume in %s; starting fresh", out_dir)
-    start = learner.num_learned_batches
 
-    rows = _read_rows(metrics_path, start)  # drops rows written after the checkpoint
-
-    def write_rows(path: Path) -> None:
-        with path.open("w", newline="") as file:
-            table = csv.DictWriter(file, CSV_COLUMNS)
-            table.writeheader()
-            table.writerows(rows)
-
-    _atomic_write(metrics_path, write_rows)
+    rows: list[dict[str, Any]] = _read_rows(metrics_path, start)  # drops rows after it
+    _write(metrics_path, lambda file: file.write(_csv_bytes(rows)))
     writer = SummaryWriter(str(out_dir / "tensorboard"), purge_step=start + 1 if start else None)
     bar = tqdm(
         range(start, total),
@@ -189,8 +333,8 @@ def train(
             row.update(metrics)
             row["collect_time_s"] = collect_time
             row["steps_per_s"] = config.batch_size / (time.perf_counter() - began)
-            with metrics_path.open("a", newline="") as file:
-                csv.DictWriter(file, CSV_COLUMNS, extrasaction="ignore").writerow(row)
+            rows.append(row)
+            _write(metrics_path, lambda file: file.write(_csv_bytes(rows)))
             for name in CSV_COLUMNS[2:]:
                 writer.add_scalar(f"ppo/{name}", row[name], global_step=number)
             bar.set_postfix(ret=f"{row['episode_return_mean']:.1f}", kl=f"{row['approx_kl']:.4f}")
@@ -222,10 +366,8 @@ def load_policy(path_or_run_dir: str | os.PathLike[str]) -> tuple[PPONetworks, P
     """The networks (in eval mode) and config of a checkpoint, or a run's latest one."""
     path = Path(path_or_run_dir)
     if path.is_dir():
-        path = path / "checkpoints" / "latest.pt"
-    state = torch.load(path, weights_only=True, map_location="cpu")
-    if state.get("format") != _CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a PPO checkpoint of format {_CHECKPOINT_FORMAT}")
+        path = path / "checkpoints" / _LATEST
+    state = _read_checkpoint(path, map_location="cpu")
     config = PPOConfig.from_dict(state["config"])
     networks = make_networks(spec_from_dict(state["spec"]), config)
     networks.load_state_dict(state["learner"]["networks"])
