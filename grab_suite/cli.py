@@ -1,4 +1,15 @@
-"""The ``grab-suite`` command line."""
+"""The ``grab-suite`` command line.
+
+Errors: bad arguments are refused before any work, with argparse's one-line
+message and exit status 2. While a command runs, an error in what was asked for
+(``ValueError``: an unknown name, a bad value, a conflict with an existing run;
+a missing, existing, unreadable or wrong kind of file) prints one line,
+``grab-suite COMMAND: error: ...`` naming the value or file, and exits with 2; any
+other ``OSError`` (a full disk, an I/O error) prints one line and exits with 1;
+Ctrl-C prints ``interrupted`` and exits with 130. Every other exception is a bug
+and keeps its traceback. ``--debug`` (or ``GRAB_SUITE_DEBUG=1``) shows the
+traceback of every error.
+"""
 
 from __future__ import annotations
 
@@ -6,9 +17,43 @@ import argparse
 import logging
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 __all__ = ["main"]
+
+DEBUG_VARIABLE = "GRAB_SUITE_DEBUG"
+# The evaluation's statistics compare policy and baseline over episodes: the
+# bootstrap CI and Pearson r of `grab_suite.evaluation.compare` need two at least.
+MIN_EVALUATION_EPISODES = 2
+# OSErrors about a path the user named (exit status 2, like other bad requests).
+_PATH_ERRORS = (
+    FileNotFoundError,
+    FileExistsError,
+    IsADirectoryError,
+    NotADirectoryError,
+    PermissionError,
+)
+
+
+def _int_at_least(minimum: int, why: str = "") -> Callable[[str], int]:
+    """An argparse ``type``: an integer >= ``minimum`` (``why`` says why, if not obvious)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be at least {minimum}{why}, got {value}")
+        return value
+
+    return parse
+
+
+_positive = _int_at_least(1)
+_evaluation_episodes = _int_at_least(
+    MIN_EVALUATION_EPISODES, " (the confidence interval and correlation need two episodes)"
+)
 
 
 def _cmd_tasks(args: argparse.Namespace) -> int:
@@ -94,7 +139,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
-    from grab_suite.experiment import run_experiment
+    from grab_suite.experiment import print_summary, run_experiment
 
     path = run_experiment(
         args.out,
@@ -104,6 +149,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         train_batches=args.train_batches,
         train_batch_size=args.train_batch_size,
     )
+    print_summary(path)
     print(f"report: {path}/report.md")
     return 0
 
@@ -258,38 +304,84 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
-def _overrides(items: Sequence[str]) -> dict[str, object]:
+def _config_item(text: str) -> tuple[str, object]:
+    """An argparse ``type`` for ``--set KEY=VALUE``: a PPOConfig field and a value of its type."""
+    import dataclasses
     import json
 
-    out: dict[str, object] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set takes KEY=VALUE, got {item!r}")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
+    from grab_suite.agents.ppo.config import PPOConfig
+
+    key, sep, raw = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    defaults = {field.name: field.default for field in dataclasses.fields(PPOConfig)}
+    if key not in defaults:
+        raise argparse.ArgumentTypeError(
+            f"{key!r} is not a PPOConfig field; valid: {', '.join(sorted(defaults))}"
+        )
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+
+    def integer(x: object) -> bool:
+        return isinstance(x, int) and not isinstance(x, bool)
+
+    default = defaults[key]
+    if isinstance(default, bool):
+        ok, kind = isinstance(value, bool), "true or false"
+    elif isinstance(default, int):
+        ok, kind = integer(value), "an integer"
+    elif isinstance(default, float):
+        ok, kind = integer(value) or isinstance(value, float), "a number"
+        value = float(value) if ok else value
+    elif isinstance(default, tuple):
+        ok = isinstance(value, list) and bool(value) and all(integer(x) for x in value)
+        kind = "a list of integers, e.g. [64,64]"
+    else:
+        ok, kind = True, ""
+    if not ok:
+        raise argparse.ArgumentTypeError(f"{key} takes {kind}, got {raw!r}")
+    return key, value
+
+
+# The train flags that choose a run's task and config (RunSpec fields); defaults in RunSpec.
+_SPEC_FLAGS = ("config", "domain", "task", "action_space", "slip_horizon")
+
+
+def _flag(name: str, value: object) -> str:
+    return f"--{name.replace('_', '-')} {value}"
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from grab_suite.runs import RunSpec, load_run_spec, train_run
 
+    given = {name: getattr(args, name) for name in _SPEC_FLAGS if getattr(args, name) is not None}
     if args.resume is not None:
+        if args.out is not None and os.path.abspath(args.out) != os.path.abspath(args.resume):
+            raise ValueError("train takes --out RUN (a new run) or --resume RUN, not both")
         out = args.resume
         spec = load_run_spec(out)
+        conflicts = {name: v for name, v in given.items() if getattr(spec, name) != v}
+        if conflicts:
+            trained = " ".join(_flag(name, getattr(spec, name)) for name in _SPEC_FLAGS)
+            asked = " ".join(_flag(name, value) for name, value in conflicts.items())
+            raise ValueError(
+                f"{out} was trained with {trained}; it cannot be resumed with {asked} "
+                "(leave those out to resume it, or train a new run with --out)"
+            )
     else:
         if args.out is None:
             raise ValueError("train needs --out RUN (or --resume RUN)")
         out = args.out
         spec = RunSpec.for_config(
-            args.config,
-            domain=args.domain,
-            task=args.task,
-            action_space=args.action_space,
-            slip_horizon=args.slip_horizon,
+            given.pop("config", RunSpec.config),
+            **given,
         )
+    overrides = dict(args.set)
+    seed = overrides.pop("seed", args.seed)
+    if args.seed is not None and seed != args.seed:
+        raise ValueError(f"--seed {args.seed} and --set seed={seed} disagree; give one")
     path = train_run(
         out,
         spec,
@@ -297,8 +389,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         workers=args.workers,
         ray_address=args.ray_address,
         resume=args.resume is not None,
-        seed=args.seed,
-        **_overrides(args.set),
+        seed=seed,
+        **overrides,
     )
     print(f"run: {path}")
     return 0
@@ -326,6 +418,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="grab-suite", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument(
+        "--debug",
+        action="store_true",
+        help=f"show the traceback of any error (or set {DEBUG_VARIABLE}=1)",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("tasks", help="list the registered tasks as a table")
@@ -337,10 +434,10 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synthesize", help="generate a synthetic episode set (deterministic)")
     p.add_argument("--out", required=True, help="output folder (manifest + episodes)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--subjects", type=int, default=10)
+    p.add_argument("--subjects", type=_positive, default=10)
     p.add_argument("--objects", nargs="+", choices=OBJECT_NAMES)
     p.add_argument("--intents", nargs="+", choices=INTENTS)
-    p.add_argument("--workers", type=int, default=1, help="processes")
+    p.add_argument("--workers", type=_positive, default=1, help="processes")
     p.add_argument("--no-transfer", action="store_true", help="skip the transfer pipeline")
     p.set_defaults(fn=_cmd_synthesize)
 
@@ -350,7 +447,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--objects", nargs="+", choices=OBJECT_NAMES)
     p.add_argument("--intents", nargs="+", choices=INTENTS)
-    p.add_argument("--workers", type=int, default=1, help="processes")
+    p.add_argument("--workers", type=_positive, default=1, help="processes")
     p.add_argument("--no-transfer", action="store_true", help="skip the transfer pipeline")
     p.set_defaults(fn=_cmd_convert)
 
@@ -360,7 +457,7 @@ def _parser() -> argparse.ArgumentParser:
         "directory of episodes (cached by parameter hash)",
     )
     p.add_argument("--episodes", required=True, help="episode folder (rewritten in place)")
-    p.add_argument("--workers", type=int, default=1, help="processes")
+    p.add_argument("--workers", type=_positive, default=1, help="processes")
     p.add_argument("--force", action="store_true", help="redo cached transfers")
     p.set_defaults(fn=_cmd_transfer)
 
@@ -378,8 +475,8 @@ def _parser() -> argparse.ArgumentParser:
         default=[1.2],
         help="overgrips to sweep (1.2 = the transfer's forces as they are)",
     )
-    p.add_argument("--max-episodes", type=int, default=None)
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--max-episodes", type=_positive, default=None)
+    p.add_argument("--workers", type=_positive, default=1)
     p.add_argument("--out", default="reports/baseline")
     p.set_defaults(fn=_cmd_baseline)
 
@@ -412,8 +509,10 @@ def _parser() -> argparse.ArgumentParser:
         default=[1.2, 1.8, 2.4],
         help="overgrips of the constant-force sweep",
     )
-    p.add_argument("--max-episodes", type=int, default=None, help="for a quick run")
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument(
+        "--max-episodes", type=_evaluation_episodes, default=None, help="for a quick run (>= 2)"
+    )
+    p.add_argument("--workers", type=_positive, default=2)
     p.add_argument(
         "--train-batches", type=int, default=4, help="batches of the short PPO run (0: none)"
     )
@@ -450,13 +549,24 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "train", help="PPO on a named task: progress bar, CSV + TensorBoard, checkpoints"
     )
-    p.add_argument("--domain", default="all")
-    p.add_argument("--task", default="stabilize_exponential")
-    p.add_argument("--config", default="improved", help="thesis, improved or quick")
+    # Task and config flags default to None so that a resume can tell them given.
+    p.add_argument("--domain", default=None, help="default all")
+    p.add_argument("--task", default=None, help="default stabilize_exponential")
+    p.add_argument("--config", default=None, help="thesis, improved (default) or quick")
     p.add_argument("--out", default=None, help="run directory")
-    p.add_argument("--resume", default=None, metavar="RUN", help="continue RUN exactly")
-    p.add_argument("--batches", type=int, default=None, help="total batches (config's default)")
-    p.add_argument("--workers", type=int, default=1, help="Ray rollout workers (1: local)")
+    p.add_argument(
+        "--resume",
+        default=None,
+        metavar="RUN",
+        help="continue RUN exactly, with its own task, config and --batches",
+    )
+    p.add_argument(
+        "--batches",
+        type=_positive,
+        default=None,
+        help="total batches (default: the config's, or a resumed run's own)",
+    )
+    p.add_argument("--workers", type=_positive, default=1, help="Ray rollout workers (1: local)")
     p.add_argument("--ray-address", default=None, help="join this Ray cluster")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument(
@@ -465,9 +575,14 @@ def _parser() -> argparse.ArgumentParser:
         choices=("grip", "reflex_grip", "joint"),
         help="default by config",
     )
-    p.add_argument("--slip-horizon", type=int, default=None, help="physics steps (100)")
+    p.add_argument("--slip-horizon", type=_positive, default=None, help="physics steps (100)")
     p.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="a PPOConfig field"
+        "--set",
+        action="append",
+        type=_config_item,
+        default=[],
+        metavar="KEY=VALUE",
+        help="a PPOConfig field (a value in JSON)",
     )
     p.set_defaults(fn=_cmd_train)
 
@@ -482,23 +597,50 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-train", action="store_true", help="skip the train-split histograms")
     p.add_argument("--no-reflex", action="store_true", help="skip the slip reflex")
     p.add_argument("--out", default="reports/evaluation")
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--max-episodes", type=int, default=None, help="per split, for quick runs")
+    p.add_argument("--workers", type=_positive, default=2)
+    p.add_argument(
+        "--max-episodes",
+        type=_evaluation_episodes,
+        default=None,
+        help=f"per split, for quick runs (>= {MIN_EVALUATION_EPISODES})",
+    )
     p.set_defaults(fn=_cmd_evaluate)
     return parser
 
 
+def _one_line(error: BaseException) -> str:
+    """An error's message on one line; an OSError as ``FILE: reason``."""
+    if isinstance(error, OSError) and error.strerror and error.filename is not None:
+        files = [os.fsdecode(error.filename)]
+        if error.filename2 is not None:
+            files.append(os.fsdecode(error.filename2))
+        text = f"{' -> '.join(files)}: {error.strerror}"
+    else:
+        text = str(error) or type(error).__name__
+    return " ".join(line.strip() for line in text.splitlines() if line.strip())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Runs ``grab-suite``; returns the exit status (see the module docstring)."""
     args = _parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    debug = args.debug or os.environ.get(DEBUG_VARIABLE, "") not in ("", "0")
+    prefix = f"grab-suite {args.command}"
     try:
         return args.fn(args)
-    except (ValueError, TypeError, FileNotFoundError) as e:
-        print(f"grab-suite {args.command}: error: {e}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(f"{prefix}: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError) as error:
+        if debug:
+            raise
+        print(f"{prefix}: error: {_one_line(error)}", file=sys.stderr)
+        return 1 if isinstance(error, OSError) and not isinstance(error, _PATH_ERRORS) else 2
 
 
 if __name__ == "__main__":
