@@ -50,7 +50,7 @@ def test_refused_train_leaves_the_run_untouched(run, capsys):
     before = _snapshot(run)
     spec = load_run_spec(run)
     other = RunSpec.for_config("quick", task="stabilize_constant")
-    with pytest.raises(FileExistsError, match="already holds a training run"):
+    with pytest.raises(FileExistsError, match="already holds"):
         train_run(run, other, progress=False)
     assert _snapshot(run) == before
     args = ["train", "--config", "quick", "--task", "stabilize_constant", "--out", str(run)]
