@@ -5,7 +5,7 @@
 start from the same state and apply the same constant joint forces; the raw
 loop leaves the mocap wrist where it is, ``env.step`` moves it every substep.
 ``noslip_cost`` compares raw ``mj_step`` on that model without and with the
-NoSlip solver that dm_control's composer arena sets (physics_defaults), in
+NoSlip solver as dm_control's composer arena and physics_defaults set it, in
 the same way.
 """
 
@@ -179,7 +179,7 @@ def noslip_cost(
 
     Both copies of the model start from the state after ``env.reset()`` and
     hold the episode's initial joint forces; the mocap wrist stays put. "On"
-    is dm_control's composer arena setting
+    is dm_control's composer arena setting, which physics_defaults chooses
     (``physics_defaults.DM_CONTROL_NOSLIP_ITERATIONS``, tolerance
     ``DM_CONTROL_NOSLIP_TOLERANCE``), "off" ``noslip_iterations = 0``.
 

@@ -27,6 +27,7 @@ __all__ = [
     "apply_options",
     "configure",
     "with_dm_control_noslip",
+    "without_noslip",
 ]
 
 # Collision bitmasks (MuJoCo collides two geoms when contype1 & conaffinity2
@@ -76,20 +77,21 @@ class PhysicsParameters:
         has it on by default; the flag is always written explicitly.)
       noslip_iterations: Iterations of MuJoCo's NoSlip post-solver, which
         re-solves the friction rows as hard constraints to suppress the
-        soft-contact creep. 0 (off), MuJoCo's default: the thesis ran
-        MuJoCo's defaults for the options it does not mention, and its slip
-        characterisation and zero-crossing detector (Secs. 3.4.5, 3.9, Figs.
-        3.4-3.6, 3.11) describe the soft contact, creep included.
-        dm_control's composer arena (``composer/arena.xml``) sets 5 with
-        tolerance 0, which the tasks inherited until this field was written
-        explicitly. Measured with MuJoCo 4.0.1: NoSlip leaves the condim-6
-        wall test as it is (``analysis.slip_characterization``) but makes the
-        tasks' constant-force grasps hold longer (embedded set: 0.91 s mean
-        stable duration against 0.57 s), so the wall test would not describe
-        the tasks' contacts; and a raw step takes about three times as long
+        soft-contact creep (MuJoCo's default is 0, off; the thesis does not
+        mention it). 5, with ``noslip_tolerance`` 0: the values of
+        dm_control's composer arena (``composer/arena.xml``), which every task
+        inherited before this field chose them, and under which the embedded
+        grasps were transferred and the shipped policy trained. Measured with
+        MuJoCo 4.0.1 without it: the transfer accepts 1 of 103 embedded
+        episodes instead of 40 (its 1 s static check fails), and 67% of the
+        shipped balanced grasps fall over 2 cm in 1 s on a still wrist.
+        With it the wall test (thesis Secs. 3.4.5, 3.9, Figs. 3.4-3.6, 3.11)
+        gives the same threshold, creep and crossings at condim 6
+        (``analysis.slip_characterization``): NoSlip does not act on that
+        contact. Cost: a raw step takes about three times as long
         (``grab-suite bench``).
-      noslip_tolerance: Early-termination tolerance of the NoSlip solver;
-        1e-6, MuJoCo's default (unused while ``noslip_iterations`` is 0).
+      noslip_tolerance: Early-termination tolerance of the NoSlip solver; 0,
+        dm_control's (every iteration runs; MuJoCo's default is 1e-6).
       gravity: Gravity vector in m/s^2 (standard gravity, ISO 80000-3).
       weld_solref: solref of the mocap-to-wrist weld. (0.005, 1): the same
         stiffness as the contacts (thesis Sec. 3.11), so the wrist follows the
@@ -104,8 +106,8 @@ class PhysicsParameters:
     cone: str = "elliptic"
     impratio: float = 1.0
     multiccd: bool = True
-    noslip_iterations: int = 0
-    noslip_tolerance: float = 1e-6
+    noslip_iterations: int = 5
+    noslip_tolerance: float = 0.0
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.80665)
     weld_solref: tuple[float, float] = (0.005, 1.0)
 
@@ -165,9 +167,8 @@ def _check_positive(name: str, values: Iterable[float]) -> None:
 DEFAULT = PhysicsParameters()
 
 # The NoSlip solver as dm_control's composer arena (``composer/arena.xml``)
-# sets it, which every composer model inherited before PhysicsParameters
-# chose it: the "with NoSlip" side of the comparisons in the slip
-# characterisation and ``grab-suite bench``.
+# sets it; DEFAULT chooses the same. The "on" side of the with/without
+# comparisons (slip characterisation, ``grab-suite bench``).
 DM_CONTROL_NOSLIP_ITERATIONS = 5
 DM_CONTROL_NOSLIP_TOLERANCE = 0.0
 
@@ -181,13 +182,18 @@ def with_dm_control_noslip(params: PhysicsParameters = DEFAULT) -> PhysicsParame
     )
 
 
+def without_noslip(params: PhysicsParameters = DEFAULT) -> PhysicsParameters:
+    """``params`` with the NoSlip solver off (``noslip_iterations`` 0, MuJoCo's default)."""
+    return dataclasses.replace(params, noslip_iterations=0)
+
+
 def apply_options(mjcf_model: mjcf.RootElement, params: PhysicsParameters = DEFAULT) -> None:
     """Writes the global ``<option>`` values of ``params`` into a root model."""
     option = mjcf_model.option
     option.timestep = params.timestep
     option.cone = params.cone
     option.impratio = params.impratio
-    # Always written: dm_control's composer arena sets noslip_iterations=5.
+    # Always written, over what dm_control's composer arena sets.
     option.noslip_iterations = params.noslip_iterations
     option.noslip_tolerance = params.noslip_tolerance
     option.gravity = params.gravity

@@ -8,8 +8,11 @@ import pytest
 from dm_control import mjcf
 
 from grab_suite import benchmarking, physics_defaults, suite
+from grab_suite.data import load_episodes
 from grab_suite.entities import Cylinder, GraspArena
 from grab_suite.physics_defaults import DEFAULT, PhysicsParameters
+from grab_suite.scene import GraspScene
+from grab_suite.transfer import wrist_frame_loads
 
 
 def test_thesis_values():
@@ -20,9 +23,6 @@ def test_thesis_values():
     assert DEFAULT.solref == (0.005, 1.0)
     # Thesis Sec. 3.4.3: torsional friction in the order of 1e-1.
     assert 0.05 <= DEFAULT.friction[1] <= 0.5
-    # The thesis ran MuJoCo's defaults for what it does not mention: no
-    # noslip post-solver, so the soft-contact creep of Sec. 3.4.5 is kept.
-    assert DEFAULT.noslip_iterations == 0
 
 
 def test_options_written_to_model():
@@ -96,13 +96,26 @@ def _flag_names(enum: type, bits: int) -> list[str]:
     )
 
 
-def test_compiled_task_model_inherits_no_unchosen_option():
-    # Every field of model.opt is either chosen by physics_defaults or
-    # MuJoCo's own compiled default: nothing comes from dm_control's
-    # composer arena (composer/arena.xml) or any other inherited MJCF.
+def _task_model() -> mujoco.MjModel:
     env = suite.load("cube_medium", "stabilize_constant", task_kwargs={"random": 0})
     env.reset()  # composer recompiles on reset
-    opt = env.physics.model.opt
+    return env.physics.model.ptr
+
+
+def _bare_model() -> mujoco.MjModel:
+    # What the slip characterisation builds: no composer arena underneath.
+    root = mjcf.RootElement()
+    physics_defaults.configure(root)
+    return mjcf.Physics.from_mjcf_model(root).model.ptr
+
+
+@pytest.mark.parametrize("build", [_task_model, _bare_model], ids=["task", "bare"])
+def test_compiled_model_inherits_no_unchosen_option(build):
+    # Every field of model.opt is either chosen by physics_defaults or
+    # MuJoCo's own compiled default: nothing comes from dm_control's
+    # composer arena (composer/arena.xml) or any other inherited MJCF, so
+    # the task and the wall study run the same options.
+    opt = build().opt
     default = mujoco.MjModel.from_xml_string("<mujoco/>").opt
     fields = sorted(n for n in dir(default) if not n.startswith("_"))
     chosen = _chosen_options(DEFAULT)
@@ -121,6 +134,28 @@ def test_compiled_task_model_inherits_no_unchosen_option():
             got, want = wrong[name]
             wrong[name] = (_flag_names(enum, got), _flag_names(enum, want))
     assert not wrong, f"model.opt (compiled, expected) not chosen by physics_defaults: {wrong}"
+
+
+def _static_drift(episode, params, seconds=1.0):
+    """Object drift (m) of a transferred grasp held still with its forces for ``seconds``."""
+    gravity, _ = wrist_frame_loads(episode, np.asarray(params.gravity))
+    scene = GraspScene(episode.skeleton, episode.object_name, params=params, gravity=gravity)
+    scene.actuators.ctrl = episode.initial_joint_forces
+    scene.set_state(episode.corrected_qpos, episode.object_pos, episode.object_quat)
+    start = scene.physics.data.xpos[scene.object_body].copy()
+    for _ in range(round(seconds / params.timestep)):
+        scene.physics.step()
+    return float(np.linalg.norm(scene.physics.data.xpos[scene.object_body] - start))
+
+
+def test_noslip_holds_the_transferred_grasps():
+    # Why DEFAULT turns NoSlip on: the embedded grasps were balanced under
+    # it; without it this one falls off the still hand within a second.
+    episodes = load_episodes(objects=["sphere_medium"], intents=["lift"])
+    (episode,) = [e for e in episodes if e.id == "syn_s10_sphere_medium_lift"]
+    assert DEFAULT.noslip_iterations > 0
+    assert _static_drift(episode, DEFAULT) < 0.002  # the transfer's static check
+    assert _static_drift(episode, physics_defaults.without_noslip()) > 0.02  # grasp lost
 
 
 def _cylinder_between_boxes(params, *, torque=0.02, seconds=3.0):

@@ -110,14 +110,18 @@ def test_default_forces_cover_the_thesis_range():
     assert len(near) >= 8 and not np.any(np.isclose(near, sc.analytic_threshold()))
 
 
-def _noslip(params=DEFAULT, **changes):
+def _noslip(params=DEFAULT):
     """``params`` with dm_control's NoSlip (composer/arena.xml: 5 iterations, tolerance 0)."""
-    return dataclasses.replace(params, noslip_iterations=5, noslip_tolerance=0.0, **changes)
+    return dataclasses.replace(params, noslip_iterations=5, noslip_tolerance=0.0)
+
+
+def _off(params=DEFAULT):
+    return dataclasses.replace(params, noslip_iterations=0)
 
 
 def test_noslip_removes_the_creep_where_it_acts_and_keeps_the_threshold():
     sliding_only = dataclasses.replace(DEFAULT, condim=3)
-    creep = sc.simulate_wall_sphere(20.0, 0.005, duration=0.5, params=sliding_only)
+    creep = sc.simulate_wall_sphere(20.0, 0.005, duration=0.5, params=_off(sliding_only))
     held = sc.simulate_wall_sphere(20.0, 0.005, duration=0.5, params=_noslip(sliding_only))
     assert creep.slip_rate_m_s > 1e-3  # soft contact: mm/s creep (thesis Sec. 3.4.5)
     assert abs(held.slip_rate_m_s) < 1e-9 and abs(held.height[-1]) < 1e-9  # NoSlip: none
@@ -135,7 +139,7 @@ def test_noslip_leaves_the_condim_6_wall_sphere_as_it_is():
     # MuJoCo's NoSlip does not act on the locked sphere's condim-6 contact:
     # creep, penetration and crossings are those of the soft contact.
     for force in (4.1, 20.0):
-        off = sc.simulate_wall_sphere(force, 0.005, duration=0.5)
+        off = sc.simulate_wall_sphere(force, 0.005, duration=0.5, params=_off())
         on = sc.simulate_wall_sphere(force, 0.005, duration=0.5, params=_noslip())
         assert on.slip_rate_m_s == pytest.approx(off.slip_rate_m_s, rel=1e-6)
         assert on.final_distance_m == pytest.approx(off.final_distance_m, rel=1e-6)
@@ -162,7 +166,7 @@ def test_characterize_writes_json_and_figures(tmp_path):
         assert len(entry["sweep"]) == len(FORCES)
         assert abs(entry["error_percent"]) < 3
     assert data["physics"]["solimp"] == list(DEFAULT.solimp)
-    assert data["physics"]["noslip_iterations"] == 0
+    assert data["physics"]["noslip_iterations"] == DEFAULT.noslip_iterations
     assert len(data["figures"]) == 4
     for name in data["figures"]:
         assert (tmp_path / name).stat().st_size > 1000
@@ -174,7 +178,7 @@ def test_characterize_writes_json_and_figures(tmp_path):
     for tc in (0.02, 0.005):
         main = data[f"{tc:g}"]
         off, on = table[tc, 6, 0], table[tc, 6, 5]
-        assert off["detected_threshold_N"] == main["detected_threshold_N"]  # the main sweep
+        assert on["detected_threshold_N"] == main["detected_threshold_N"]  # the main sweep
         assert on["detected_threshold_N"] == pytest.approx(off["detected_threshold_N"])
         assert on["constant_slip_rate_m_s"] == pytest.approx(off["constant_slip_rate_m_s"])
         assert table[tc, 3, 0]["constant_slip_rate_m_s"] > 1e-3  # creep

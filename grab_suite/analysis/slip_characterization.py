@@ -106,13 +106,13 @@ Definitions:
 With and without NoSlip (``noslip_comparison`` in the JSON and
 ``report.md``): MuJoCo's NoSlip post-solver re-solves the friction rows as
 hard constraints, which is meant to remove the constant creep. The study
-repeats each sweep with it off (``physics_defaults.DEFAULT``) and on as
-dm_control's composer arena sets it (5 iterations, tolerance 0), at the
-physics defaults' condim 6 and at condim 3 (sliding friction only). Measured
-with MuJoCo 4.0.1: at condim 3 NoSlip removes the creep (below 1e-9 m/s, from
-2.5 mm/s at T = 0.005 s) and the threshold stays at m*g/mu, since NoSlip
-keeps the friction cone; at condim 6 it leaves the locked sphere's creep,
-penetration and crossings as they are.
+repeats each sweep with it on as dm_control's composer arena sets it (5
+iterations, tolerance 0; ``physics_defaults.DEFAULT``) and off (MuJoCo's
+default), at the physics defaults' condim 6 and at condim 3 (sliding friction
+only). Measured with MuJoCo 4.0.1: at condim 6 NoSlip leaves the locked
+sphere's creep, penetration, crossings and threshold as they are; at condim 3
+it removes the creep (below 1e-9 m/s, from 2.6 mm/s at T = 0.005 s) and the
+threshold stays at m*g/mu, since NoSlip keeps the friction cone.
 """
 
 from __future__ import annotations
@@ -668,11 +668,7 @@ def detected_threshold(
 
 def _noslip_settings(params: PhysicsParameters) -> tuple[PhysicsParameters, PhysicsParameters]:
     """(without NoSlip, with dm_control's NoSlip), otherwise ``params``."""
-    off = params
-    if params.noslip_iterations != 0:
-        off = dataclasses.replace(
-            params, noslip_iterations=0, noslip_tolerance=DEFAULT.noslip_tolerance
-        )
+    off = params if params.noslip_iterations == 0 else physics_defaults.without_noslip(params)
     return off, physics_defaults.with_dm_control_noslip(params)
 
 
@@ -823,11 +819,11 @@ def characterize(
         ]
         report[key] = entry
     report["noslip_comparison"] = {
-        "off": "noslip_iterations 0 (MuJoCo's default; physics_defaults.DEFAULT)",
+        "off": "noslip_iterations 0 (MuJoCo's default)",
         "on": (
             f"noslip_iterations {physics_defaults.DM_CONTROL_NOSLIP_ITERATIONS}, "
             f"noslip_tolerance {physics_defaults.DM_CONTROL_NOSLIP_TOLERANCE:g} "
-            "(dm_control's composer/arena.xml)"
+            "(dm_control's composer/arena.xml; physics_defaults.DEFAULT)"
         ),
         "rows": comparison,
     }
