@@ -38,10 +38,6 @@ PRETRAINED_EVALUATION = ("pretrained policy", "evaluation_pretrained")
 SHORT_RUN = {"batch_size": 2048, "num_envs": 8, "num_minibatches": 16, "checkpoint_every": 2}
 
 
-# Transitional alias while callers move to grab_suite.fileio.
-write_json_atomic = fileio.write_json
-
-
 def _time_constants(slip: dict[str, Any]) -> dict[str, dict[str, float]]:
     """The per-time-constant entries of ``slip_characterization.json``."""
     return {k: v for k, v in slip.items() if isinstance(v, dict) and "detected_threshold_N" in v}
