@@ -36,7 +36,7 @@ def _first_ok(object_name, max_force_error=1.0):
 
 @pytest.mark.parametrize("object_name", ["cube_medium", "sphere_medium", "cylinder_medium"])
 def test_balanced_grasp_holds_for_one_second(object_name):
-    # An episode whose balancing reports a 5% match (the bound).
+    # An episode whose balancing reports a 5% match (the balancing tolerance).
     episode = _first_ok(object_name, max_force_error=0.05)
     gravity, _ = wrist_frame_loads(episode, np.asarray(physics_defaults.DEFAULT.gravity))
     scene = GraspScene(episode.skeleton, object_name, gravity=gravity)

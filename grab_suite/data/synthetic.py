@@ -13,7 +13,7 @@ built to exercise every stage of the real pipeline:
   with ``mj_geomDistance`` (thumb opposing the fingers, or the palm).
 * **Mocap errors.** The errors the thesis found in real GRAB grasps (Sec.
   3.3, 3.6): contact fingers are left hovering above the surface or pushed
-  into it, on purpose, so that pose adaptation (issue 4) has real work to do.
+  into it, on purpose, so that pose adaptation has real work to do.
   The erroneous pose is observed as noisy keypoints and retargeted with the
   same least-squares fit as GRAB data (``grab_suite.data.retarget``).
 * **Wrist motion.** Minimum-jerk movements for the four GRAB intents (lift,
@@ -218,7 +218,7 @@ class SyntheticConfig:
       n_subjects: Number of synthetic subjects (half women, half men).
       objects: Object names to generate.
       intents: GRAB intents to generate.
-      frame_rate: Mocap rate in Hz (GRAB: 120, issue 3 / GRAB ``framerate``).
+      frame_rate: Mocap rate in Hz (GRAB: 120, its ``framerate``).
       position_wobble_m: SD of white position noise per sample: optical mocap
         marker jitter is sub-millimetre.
       orientation_wobble_deg: SD of white orientation noise per sample.

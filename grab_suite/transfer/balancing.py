@@ -53,7 +53,7 @@ class BalanceConfig:
       max_bracket_steps: Cap on bracketing steps per contact.
       bisections: Bisection steps per contact once bracketed.
       force_tolerance: Relative normal-force error accepted per contact
-        (the issue's acceptance: within 5%).
+        (5%: our choice; Alg. 3.2 stops at a chosen pose-change threshold, thesis Sec. 3.7).
       force_floor: Force (N) below which errors are judged absolutely
         (a target of 0.01 N need not match to 5%).
       max_iterations: Cap on outer iterations.

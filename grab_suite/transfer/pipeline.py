@@ -90,8 +90,8 @@ class TransferConfig:
         and the metadata records what it reached; up to 25% is accepted here
         because the static check below is the real test of a stand-up grasp.
       static_check_s: The balanced grasp is then simulated this long on a
-        still wrist (wrist-frame apparent gravity, forces held); the issue's
-        acceptance test of balancing, applied to every episode.
+        still wrist (wrist-frame apparent gravity, forces held): the acceptance
+        test of balancing, applied to every episode.
       static_drift_bound: Largest object drift (m) in that check: a tenth of
         the 2 cm grasp-loss threshold. A grasp that balances to 5% can still
         sit on an unstable equilibrium and creep off; those are kept out.
