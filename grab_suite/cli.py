@@ -567,7 +567,13 @@ def _parser() -> argparse.ArgumentParser:
         help="total batches (default: the config's, or a resumed run's own)",
     )
     p.add_argument("--workers", type=_positive, default=1, help="Ray rollout workers (1: local)")
-    p.add_argument("--ray-address", default=None, help="join this Ray cluster")
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        help="join this existing Ray cluster: its nodes run the suite's code, and anyone who "
+        "can reach it can run code there (docs/distributed.md); without it, a local Ray "
+        "instance listens on 127.0.0.1 only",
+    )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument(
         "--action-space",
