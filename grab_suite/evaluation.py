@@ -41,8 +41,10 @@ __all__ = [
     "BaselineActor",
     "EpisodeResult",
     "compare",
+    "evaluate_controllers",
     "pareto_curve",
     "run_actor",
+    "write_evaluation_report",
 ]
 
 ActorFactory = Callable[[acme.specs.EnvironmentSpec], acme.core.Actor]

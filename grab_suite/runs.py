@@ -51,6 +51,7 @@ __all__ = [
     "make_env",
     "policy_actor",
     "pretrained_run",
+    "render_policy",
     "train_run",
 ]
 
@@ -66,7 +67,7 @@ class RunSpec:
     Attributes:
       domain, task: The named suite task (``suite.load``).
       split: Episode split trained on (``train``: the test split is held out).
-      action_space: ``grip`` or ``joint`` (see the module docstring).
+      action_space: One of ``ACTION_SPACES`` (see the module docstring).
       action_mode: The task's ``absolute`` or ``residual`` actions.
       slip_horizon: Physics steps of the slip prediction.
       config: PPO config name (``thesis``, ``improved``, ``quick``).

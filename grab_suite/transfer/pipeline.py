@@ -65,6 +65,7 @@ __all__ = [
     "is_usable",
     "transfer_directory",
     "transfer_episode",
+    "transfer_episodes",
     "transfer_key",
     "wrist_frame_loads",
 ]

@@ -42,6 +42,7 @@ __all__ = [
     "collect_batch",
     "derive_seed",
     "reseed",
+    "step_environment",
 ]
 
 _log = logging.getLogger(__name__)

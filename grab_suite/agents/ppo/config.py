@@ -1,8 +1,9 @@
 """PPO hyperparameters: one frozen dataclass and the named presets.
 
 Every default lives here and only here; `PPOBuilder` turns a config into the agent's
-parts, and the collectors read the sizes they need from it. Sources: the thesis (Sec. 3.10.1 network, Sec. 3.11 training set-up, Eq. 3.14
-clipped objective) where it states a value, otherwise the PPO paper's MuJoCo settings
+parts, and the collectors read the sizes they need from it. Sources: the thesis (Sec.
+3.10.1 network, Sec. 3.11 training set-up, Eq. 3.14 clipped objective) where it states a
+value, otherwise the PPO paper's MuJoCo settings
 (Schulman et al. 2017, Table 3) as used by cleanrl's ``ppo_continuous_action.py``.
 """
 
