@@ -9,4 +9,6 @@ import os as _os
 # Headless rendering: pick an offscreen backend unless the user chose one.
 _os.environ.setdefault("MUJOCO_GL", "egl")
 
+__all__ = ["__version__"]
+
 __version__ = "0.1.0"

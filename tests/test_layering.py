@@ -9,6 +9,7 @@ indirectly; a helper both need lives in the lower one.
 import ast
 import importlib.util
 import json
+import pkgutil
 import subprocess
 import sys
 from pathlib import Path
@@ -107,13 +108,19 @@ def test_importing_a_building_block_loads_no_stage(block):
     )
 
 
+def _public_modules() -> tuple[str, ...]:
+    """Every public module of the package (private ``_x`` modules excluded)."""
+    import grab_suite
+
+    names = ["grab_suite"]
+    for info in pkgutil.walk_packages(grab_suite.__path__, "grab_suite."):
+        if not any(part.startswith("_") for part in info.name.split(".")):
+            names.append(info.name)
+    return tuple(names)
+
+
 # Modules whose ``__all__`` must list every name the rest of the project imports from them.
-EXPORTING = (
-    "grab_suite.agents",
-    "grab_suite.agents.reflex",
-    "grab_suite.reflex_law",
-    "grab_suite.wrappers",
-)
+EXPORTING = _public_modules()
 
 
 def _project_imports() -> list[tuple[str, int, str, str]]:
@@ -136,7 +143,10 @@ def test_all_lists_what_the_project_imports(module):
     missing = [
         f"{path}:{line} imports {name}"
         for path, line, source, name in _project_imports()
-        if source == module and name not in exported
+        if source == module
+        and name not in exported
+        and not name.startswith("_")  # private on purpose
+        and importlib.util.find_spec(f"{module}.{name}") is None  # a submodule
     ]
     assert not missing, f"{module}.__all__ is {exported}; add the names: {'; '.join(missing)}"
     # A package's __all__ may name its submodules, which it imports on demand.
