@@ -7,9 +7,7 @@ import errno
 import itertools
 import logging
 import math
-import os
 import time
-from pathlib import Path
 
 import acme
 import dm_env
@@ -487,31 +485,20 @@ def _assert_same_networks(run_a, run_b):
         assert torch.equal(a[key], b[key]), key
 
 
-def test_full_disk_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
+def test_full_disk_keeps_the_previous_checkpoint(tmp_path, monkeypatch, full_disk_on_save):
     config = get_config("quick", batch_size=256, checkpoint_every=1)
     whole, run = tmp_path / "whole", tmp_path / "run"
     train(FakeEnv, config, whole, num_batches=2, progress=False)
-    save = torch.save
-
-    def fills_the_disk(obj, file):  # the second checkpoint is cut short by a full disk
-        if not (run / "checkpoints" / "ckpt_00001.pt").exists():
-            return save(obj, file)
-        half = b"PK\x03\x04 half a checkpoint"
-        if isinstance(file, str | os.PathLike):
-            Path(file).write_bytes(half)
-        else:
-            file.write(half)
-        raise OSError(errno.ENOSPC, "No space left on device")
-
-    monkeypatch.setattr(torch, "save", fills_the_disk)
+    # The second checkpoint is cut short by a full disk.
+    full_disk_on_save(when=lambda: (run / "checkpoints" / "ckpt_00001.pt").exists())
     with pytest.raises(OSError, match="ckpt_00002.pt") as error:
         train(FakeEnv, config, run, num_batches=2, progress=False)
     assert error.value.errno == errno.ENOSPC
     assert _checkpoint_names(run) == ["ckpt_00001.pt", "latest.pt"]  # no temporary file
     state = torch.load(run / "checkpoints" / "latest.pt", weights_only=True)
     assert state["learner"]["num_learned_batches"] == 1
-    monkeypatch.setattr(torch, "save", save)
-    train(FakeEnv, config, run, resume=True, progress=False)  # once there is room again
+    monkeypatch.undo()  # torch.save as it was: there is room again
+    train(FakeEnv, config, run, resume=True, progress=False)
     _assert_same_networks(whole, run)
     assert _rows(run) == _rows(whole)
 

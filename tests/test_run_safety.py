@@ -1,10 +1,8 @@
 """Training runs and the command line never corrupt a run or crash with a traceback."""
 
-import errno
 import json
 import os
 import shutil
-from pathlib import Path
 
 import pytest
 import torch
@@ -127,16 +125,8 @@ def test_os_errors_are_one_line(tmp_path, capsys):
     assert err == f"grab-suite evaluate: error: {tmp_path / 'run.json'}: Is a directory"
 
 
-def test_a_full_disk_is_one_line_naming_the_file(tmp_path, capsys, monkeypatch):
-    def full(obj, file):  # writes part of the checkpoint, then the disk is full
-        half = b"PK\x03\x04 half a checkpoint"
-        if isinstance(file, str | os.PathLike):
-            Path(file).write_bytes(half)
-        else:
-            file.write(half)
-        raise OSError(errno.ENOSPC, "No space left on device")
-
-    monkeypatch.setattr(torch, "save", full)
+def test_a_full_disk_is_one_line_naming_the_file(tmp_path, capsys, full_disk_on_save):
+    full_disk_on_save()  # the checkpoint is cut short by a full disk
     run = tmp_path / "run"
     assert cli.main(["train", *TINY, "--batches", "1", "--out", str(run)]) == 1
     err = capsys.readouterr().err.strip()  # after the progress bar
