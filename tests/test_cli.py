@@ -50,7 +50,10 @@ def test_experiment_writes_report(tmp_path, capsys):
         "128",
     ]
     assert cli.main(args) == 0
-    assert str(out) in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert str(out) in printed
+    # The summary table is printed in the terminal too: every evaluation's rows.
+    assert "constant-force baseline" in printed and "reflex" in printed
     evaluation = json.loads((out / "evaluation_short_run" / "evaluation.json").read_text())
     assert evaluation["n_episodes"] == 2
     assert {"policy", "slip reflex"} <= set(evaluation["splits"]["test"]["comparison"])
@@ -59,7 +62,9 @@ def test_experiment_writes_report(tmp_path, capsys):
     assert results["summary"]["n_episodes"] == 2
     assert all(0.0 <= r["relative_duration"] <= 1.0 for r in results["records"])
     assert (out / "baseline" / "fig4_1_durations.png").stat().st_size > 1000
-    assert "synthetic" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert "synthetic" in report
+    assert "| short improved run | slip reflex | 2 |" in report
 
 
 def test_synthesize_and_transfer_cli(tmp_path, capsys):
