@@ -7,7 +7,8 @@ without touching the model code. ``apply_options`` writes the global
 per-geom contact values into geoms; ``configure`` does both for a whole model,
 attached entities included.
 
-Sources are cited as "thesis Sec. X" for the thesis in ``shared/thesis``.
+Sources are cited as "thesis Sec. X" for the thesis *Use of Slip Prediction for Learning
+Grasp-Stability Policies in Robotic-Grasp Simulation*.
 """
 
 from __future__ import annotations
