@@ -382,10 +382,8 @@ def render_policy(run: str | os.PathLike[str], env: dm_env.Environment) -> Calla
     state = {"first": True}
 
     def policy(timestep: dm_env.TimeStep):
-        if isinstance(wrapper, ReflexGripAction):
-            if timestep.first() or state["first"]:
-                wrapper._multiplier[:] = 1.0
-            timestep = wrapper._observe(timestep)
+        if wrapper is not None:
+            timestep = wrapper.observe(timestep, new_episode=state["first"])
         state["first"] = False
         action = actor.select_action(timestep.observation)
         return action if wrapper is None else wrapper.joint_offsets(action)

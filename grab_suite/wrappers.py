@@ -77,6 +77,15 @@ class FingerGripAction(dm_env.Environment):
         u = np.repeat(np.clip(action, -1.0, 1.0), _JOINTS_PER_FINGER)
         return self._scale * u * self._env.task.initial_joint_forces
 
+    def observe(self, timestep: dm_env.TimeStep, *, new_episode: bool = False) -> dm_env.TimeStep:
+        """This wrapper's view of a timestep the wrapped environment produced elsewhere.
+
+        For loops that step the wrapped environment themselves (a renderer) and
+        use this wrapper only to turn actions into joint forces. Grip scales
+        keep no state, so the timestep is returned as it is.
+        """
+        return timestep
+
     def reseed(self, seed: int) -> None:
         """Reseeds the wrapped environment's episode draws (takes effect at the next reset)."""
         self._env.random_state.seed(seed)
@@ -131,6 +140,12 @@ class ReflexGripAction(FingerGripAction):
         self._reflex = ReflexConfig() if reflex is None else reflex
         self._multiplier = np.ones(len(FINGERS))
         self._last: dict[str, np.ndarray] | None = None
+
+    def observe(self, timestep: dm_env.TimeStep, *, new_episode: bool = False) -> dm_env.TimeStep:
+        """The timestep with ``reflex_multiplier``; ``new_episode`` restarts the squeeze at 1."""
+        if new_episode or timestep.first():
+            self._multiplier = np.ones(len(FINGERS))
+        return self._observe(timestep)
 
     def _observe(self, timestep: dm_env.TimeStep) -> dm_env.TimeStep:
         self._last = timestep.observation

@@ -64,3 +64,30 @@ def test_reflex_grip_zero_action_is_the_reflex():
             break
     with pytest.raises(ValueError, match="slip_prediction"):
         ReflexGripAction(_residual_env())
+
+
+def test_reflex_grip_observe_follows_an_outside_loop_exactly():
+    from grab_suite.wrappers import ReflexGripAction
+
+    def load():
+        return suite.load(
+            "sphere_medium",
+            "stabilize_exponential",
+            task_kwargs={"random": 0, "action_mode": "residual"},
+        )
+
+    wrapped = ReflexGripAction(load())
+    outside = ReflexGripAction(load())  # only turns actions into joint forces
+    a = wrapped.reset()
+    b = outside.observe(outside.environment.reset(), new_episode=True)
+    for _ in range(10):
+        key = "reflex_multiplier"
+        np.testing.assert_array_equal(a.observation[key], b.observation[key])
+        if a.last():
+            break
+        a = wrapped.step(np.zeros(5))
+        b = outside.observe(outside.environment.step(outside.joint_offsets(np.zeros(5))))
+        np.testing.assert_array_equal(wrapped.physics.data.qpos, outside.physics.data.qpos)
+    # A new episode restarts the squeeze.
+    restarted = outside.observe(b, new_episode=True)
+    np.testing.assert_array_equal(restarted.observation["reflex_multiplier"], np.ones(5))
