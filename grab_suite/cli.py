@@ -417,7 +417,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="grab-suite", description=__doc__)
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument(
+        "-v", "--verbose", action="store_true", help="log progress details (DEBUG level)"
+    )
     parser.add_argument(
         "--debug",
         action="store_true",
@@ -629,9 +631,13 @@ def _one_line(error: BaseException) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs ``grab-suite``; returns the exit status (see the module docstring)."""
     args = _parser().parse_args(argv)
+    # force: dm_control's absl import has already configured the root logger,
+    # which would otherwise make this call (and --verbose) a no-op. Progress
+    # bars and printed tables are the normal output; logs are warnings unless -v.
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
+        level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
+        force=True,
     )
     debug = args.debug or os.environ.get(DEBUG_VARIABLE, "") not in ("", "0")
     prefix = f"grab-suite {args.command}"

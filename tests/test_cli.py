@@ -94,3 +94,14 @@ def test_bench_prints_ratio(capsys):
         ratio = float(out.split(label)[1].split()[0])
         assert 0 < ratio < 2
     assert float(out.split("reset:")[1].split()[0]) > 0
+
+
+def test_verbose_turns_on_debug_logging(capsys):
+    import logging
+
+    assert cli.main(["-v", "tasks"]) == 0
+    logging.getLogger("grab_suite.test").debug("a detail")
+    assert "DEBUG grab_suite.test: a detail" in capsys.readouterr().err
+    assert cli.main(["tasks"]) == 0
+    logging.getLogger("grab_suite.test").info("not shown")
+    assert "not shown" not in capsys.readouterr().err
