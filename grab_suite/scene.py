@@ -23,6 +23,7 @@ from collections.abc import Mapping, Sequence
 import mujoco
 import numpy as np
 from dm_control import mjcf
+from lxml import etree
 
 from grab_suite import physics_defaults
 from grab_suite.entities import FINGERS, CapsuleHand, GraspArena, HandSkeleton, Prop, make_prop
@@ -128,7 +129,17 @@ class _PropCopy(Prop):
     """A prop rebuilt from a :class:`PropSpec`."""
 
     def _build(self, spec: PropSpec) -> None:
-        self._mjcf_root = mjcf.from_xml_string(spec.xml, assets=dict(spec.assets))
+        try:
+            self._mjcf_root = mjcf.from_xml_string(spec.xml, assets=dict(spec.assets))
+        except etree.XMLSyntaxError as e:
+            # lxml refuses a single text value over 10 MB: a mesh of ~100k vertices.
+            reason = " ".join(str(e).split())
+            raise ValueError(
+                f"prop {spec.name!r}: its MJCF ({len(spec.xml) / 1e6:.0f} MB of text) is too "
+                f"large to copy ({reason}); simplify the mesh to a few thousand vertices (e.g. "
+                f"trimesh's simplify_quadric_decimation, or its convex hull of fewer points). "
+                f"MuJoCo collides with the mesh's convex hull, so detail beyond that is unused."
+            ) from e
         self._body = self._mjcf_root.find("body", spec.body)
         self._geom = self._mjcf_root.find("geom", spec.geom)
         self._shape = spec.shape

@@ -287,6 +287,9 @@ def test_the_cache_key_of_a_very_fine_mesh_is_quick():
     key = _key(spec)
     assert time.perf_counter() - start < 5.0
     assert len(key) == 64 and key == _key(spec)
+    # Copying it for synthesis is refused with the fix, not a raw lxml error.
+    with pytest.raises(ValueError, match="'fine_sphere'.*simplify the mesh"):
+        spec.build()
 
 
 def test_the_cache_key_follows_the_mesh_and_mass_not_the_contact_values():
