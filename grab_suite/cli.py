@@ -91,7 +91,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         "ratio env/raw",
         "reset ms",
     ):
-        table.add_column(column, justify="right")
+        # The task names tell the slip and no-slip rows apart: never cut them.
+        table.add_column(column, justify="right", no_wrap=column == "task")
     noslip = args.task if args.task.endswith("_noslip") else f"{args.task}_noslip"
     ours: dict[str, object] = {}
     for task in (noslip, noslip.removesuffix("_noslip")):

@@ -94,6 +94,8 @@ def test_bench_prints_ratio(capsys):
         ratio = float(out.split(label)[1].split()[0])
         assert 0 < ratio < 2
     assert float(out.split("reset:")[1].split()[0]) > 0
+    # The table names both tasks in full, so its rows can be told apart.
+    assert "stabilize_constant_noslip" in out and "stabilize_constant " in out
 
 
 def test_verbose_turns_on_debug_logging(capsys):
