@@ -693,24 +693,20 @@ def _noslip_row(result: SlipSweep, params: PhysicsParameters) -> dict[str, Any]:
 def noslip_comparison(
     time_constant: float,
     *,
-    mass: float = THESIS_MASS_KG,
-    friction: float = 1.0,
-    forces: Sequence[float] | None = None,
-    duration: float = 1.0,
-    refine_tol: float = DEFAULT_REFINE_TOL,
     params: PhysicsParameters = DEFAULT,
     condims: Sequence[int] = NOSLIP_CONDIMS,
     done: SlipSweep | None = None,
-    on_run: Callable[[SlipRun], None] | None = None,
+    **sweep_options: Any,
 ) -> list[dict[str, Any]]:
     """The sweep without and with dm_control's NoSlip, at each of ``condims``.
 
     Args:
-      time_constant, mass, friction, forces, duration, refine_tol, on_run: As
-        for :func:`sweep`.
+      time_constant: As for :func:`sweep`.
       params: Every other physics value; its NoSlip setting is replaced.
       condims: Contact dimensionalities to compare at.
       done: The sweep already run with ``params`` itself (reused, not rerun).
+      **sweep_options: :func:`sweep`'s other options (``mass``, ``friction``,
+        ``forces``, ``duration``, ``refine_tol``, ``on_run``).
 
     Returns:
       One JSON-ready row per (condim, NoSlip setting): the thresholds, the
@@ -723,10 +719,7 @@ def noslip_comparison(
             if done is not None and setting == params:
                 result = done
             else:
-                result = sweep(
-                    time_constant, mass=mass, friction=friction, forces=forces,
-                    duration=duration, refine_tol=refine_tol, params=setting, on_run=on_run,
-                )  # fmt: skip
+                result = sweep(time_constant, params=setting, **sweep_options)
             rows.append(_noslip_row(result, setting))
     return rows
 
