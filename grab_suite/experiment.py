@@ -110,8 +110,12 @@ def run_experiment(
         "(constant joint forces, Sec. 4.2), a short `improved` PPO run with slip inputs, and",
         "the evaluations against the baseline on the held-out test split.",
         "",
+        "The short run is a check that training works end to end (a few batches), not a",
+        "trained policy: the pretrained policy's rows are the trained result.",
+        "",
         "- [baseline report](baseline/report.md)",
-        "- slip characterisation: `slip/slip_characterization.json` and figures in `slip/`",
+        "- slip characterisation: [report](slip/report.md), `slip/slip_characterization.json`"
+        " and figures in `slip/`",
     ]
     lines += [f"- [{name}]({folder}/report.md)" for name, folder, _ in evaluations]
     lines += ["", "## Test split against the constant-force baseline", ""]
