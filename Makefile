@@ -13,11 +13,11 @@ SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 ffmpeg
 
 .PHONY: run test lint format bench system-deps clean
 
-$(VENV)/.installed: setup.cfg pyproject.toml
+$(VENV)/.installed: setup.cfg pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[test,grab,ray]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[test,grab,ray]'
 	touch $@
 
 system-deps:
