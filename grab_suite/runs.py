@@ -37,7 +37,7 @@ from grab_suite.agents.ppo import (
     get_config,
     load_policy,
 )
-from grab_suite.agents.ppo.training import check_run_dir
+from grab_suite.agents.ppo.training import check_run_dir, read_config
 from grab_suite.agents.ppo.training import train as ppo_train
 from grab_suite.tasks import DEFAULT_SLIP_HORIZON
 from grab_suite.wrappers import FingerGripAction, ReflexGripAction
@@ -133,13 +133,6 @@ def load_run_spec(run: str | os.PathLike[str]) -> RunSpec:
         raise ValueError(f"{path}: invalid run description ({error})") from None
 
 
-def _saved_config(path: Path) -> PPOConfig:
-    try:
-        return PPOConfig.from_dict(json.loads(path.read_text()))
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"{path}: not a PPOConfig ({error})") from None
-
-
 def _resumed_config(out: Path, spec: RunSpec, overrides: Mapping[str, Any]) -> PPOConfig | None:
     """The config of the run in ``out`` (None: it has none yet), checked against a resume.
 
@@ -163,7 +156,7 @@ def _resumed_config(out: Path, spec: RunSpec, overrides: Mapping[str, Any]) -> P
     config_file = out / "config.json"
     if not config_file.exists():
         return None
-    saved = _saved_config(config_file)
+    saved = read_config(config_file)
     wanted = PPOConfig.from_dict({**saved.to_dict(), **overrides})
     changed = [
         f"{key}={getattr(saved, key)!r} (given {getattr(wanted, key)!r})"

@@ -48,7 +48,7 @@ from grab_suite.agents.ppo.networks import (
     spec_to_dict,
 )
 
-__all__ = ["CSV_COLUMNS", "TIME_COLUMNS", "check_run_dir", "load_policy", "train"]
+__all__ = ["CSV_COLUMNS", "TIME_COLUMNS", "check_run_dir", "load_policy", "read_config", "train"]
 
 _log = logging.getLogger(__name__)
 
@@ -74,25 +74,15 @@ CSV_COLUMNS = (
 )
 
 
-def _write(path: Path, write: Callable[[BinaryIO], Any]) -> None:
-    """`fileio.write_with`; an OSError that names no file (a full disk) is given ``path``."""
-    try:
-        fileio.write_with(path, write)
-    except OSError as error:
-        if error.filename is None:
-            error.filename = os.fspath(path)
-        raise
-
-
 def _write_checkpoint(directory: Path, state: dict[str, Any], num_batches: int) -> Path:
     path = directory / f"ckpt_{num_batches:05d}.pt"
-    _write(path, lambda file: torch.save(state, file))
+    fileio.write_with(path, lambda file: torch.save(state, file))
 
     def copy(file: BinaryIO) -> None:
         with path.open("rb") as source:
             shutil.copyfileobj(source, file)
 
-    _write(directory / _LATEST, copy)
+    fileio.write_with(directory / _LATEST, copy)
     return path
 
 
@@ -157,6 +147,16 @@ def _resume_state(directory: Path) -> tuple[Path, dict[str, Any]] | None:
             f"Remove {directory} to train from scratch"
         )
     return None
+
+
+def read_config(path: str | os.PathLike[str]) -> PPOConfig:
+    """The `PPOConfig` in a run's ``config.json``; ValueError naming the file if it is not one."""
+    path = Path(path)
+    values = _read_config_dict(path)
+    try:
+        return PPOConfig.from_dict(values)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{path}: not a PPOConfig ({error})") from None
 
 
 def _read_config_dict(path: Path) -> dict[str, Any]:
@@ -291,7 +291,7 @@ def train(
             f"at least {start}"
         )
     out_dir.mkdir(parents=True, exist_ok=True)
-    _write(config_path, lambda file: file.write(json.dumps(config.to_dict(), indent=2).encode()))
+    fileio.write_json(config_path, config.to_dict())
 
     builder = PPOBuilder(config)
     own_collector = collector is None
@@ -307,7 +307,7 @@ def train(
         _log.info("nothing to resume in %s; starting fresh", out_dir)
 
     rows: list[dict[str, Any]] = _read_rows(metrics_path, start)  # drops rows after it
-    _write(metrics_path, lambda file: file.write(_csv_bytes(rows)))
+    fileio.write_bytes(metrics_path, _csv_bytes(rows))
     writer = SummaryWriter(str(out_dir / "tensorboard"), purge_step=start + 1 if start else None)
     bar = tqdm(
         range(start, total),
@@ -334,7 +334,7 @@ def train(
             row["collect_time_s"] = collect_time
             row["steps_per_s"] = config.batch_size / (time.perf_counter() - began)
             rows.append(row)
-            _write(metrics_path, lambda file: file.write(_csv_bytes(rows)))
+            fileio.write_bytes(metrics_path, _csv_bytes(rows))
             for name in CSV_COLUMNS[2:]:
                 writer.add_scalar(f"ppo/{name}", row[name], global_step=number)
             bar.set_postfix(ret=f"{row['episode_return_mean']:.1f}", kl=f"{row['approx_kl']:.4f}")
