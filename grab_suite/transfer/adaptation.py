@@ -19,13 +19,25 @@ For each finger, its proximity to the object is MuJoCo's own signed distance
   translational contact Jacobian (``mj_jac``), until the depth is <= r_max.
 * Fingers farther than ``margin`` (unless the data labels them in contact),
   or in contact within ``r_max``, are left exactly as they are.
+
+``reclose_fingers`` gives other readings of a grasp, which transfer falls
+back on when the adapted grasp does not stand: each finger labelled in
+contact is opened along its closing line (the line in joint space from its
+open pose through its observed pose) and closed again until it first touches
+the object, at ``contact_depth``. Where Alg. 3.1 moves a hovering or
+penetrating finger by the smallest joint change, which may be sideways, and
+pushes a penetrating one out along the contact normal, re-closing puts every
+labelled finger on the surface it approached while closing, with the shape
+of its observed pose. That also repairs a labelled finger observed closed
+past the object (curled under it, or out the far side of a small one),
+which no local move can bring back to the side it grasps from.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import mujoco
 import numpy as np
@@ -33,7 +45,7 @@ import numpy as np
 from grab_suite.entities import FINGERS
 from grab_suite.scene import GraspScene
 
-__all__ = ["AdaptationConfig", "AdaptationResult", "adapt_pose"]
+__all__ = ["AdaptationConfig", "AdaptationResult", "adapt_pose", "closing_line", "reclose_fingers"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +63,10 @@ class AdaptationConfig:
         (thesis Sec. 3.11), beyond which the contact is at full impedance.
       r_step: Step along the contact normal (m) per penetration iteration.
       max_penetration_iterations: Cap on those iterations per finger.
+      contact_depth: Penetration (m) at which ``reclose_fingers`` stops a
+        closing finger: half the solimp width of 1 mm (thesis Sec. 3.11; the
+        half is our choice, as for the synthetic grasps), so the contact sits
+        on the impedance ramp, within ``r_max``.
     """
 
     margin: float = 0.0045
@@ -59,14 +75,17 @@ class AdaptationConfig:
     r_max: float = 0.001
     r_step: float = 0.0002
     max_penetration_iterations: int = 200
+    contact_depth: float = 0.0005
 
     def __post_init__(self) -> None:
-        for name in ("margin", "j_step", "j_max", "r_max", "r_step"):
+        for name in ("margin", "j_step", "j_max", "r_max", "r_step", "contact_depth"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"AdaptationConfig.{name} must be positive, got {value!r}")
         if self.j_step > self.j_max:
             raise ValueError("AdaptationConfig.j_step must not exceed j_max")
+        if self.contact_depth > self.r_max:
+            raise ValueError("AdaptationConfig.contact_depth must not exceed r_max")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,7 +96,9 @@ class AdaptationResult:
       qpos: (20,) corrected joint angles.
       actions: finger -> one of "far" (beyond the margin, untouched), "ok"
         (in contact within r_max, untouched), "hover_fixed", "penetration_fixed",
-        "hover_unresolved", "penetration_unresolved".
+        "hover_unresolved", "penetration_unresolved"; from ``reclose_fingers``:
+        "reclosed", "not_reclosed" (no contact along its closing line: left as
+        it was) and "kept" (not labelled in contact: left as it was).
       proximity_before, proximity_after: finger -> signed distance (m).
     """
 
@@ -266,6 +287,94 @@ def adapt_pose(
                     actions[finger] = "penetration_fixed" if ok else "penetration_unresolved"
             elif actions[finger] == "penetration":
                 actions[finger] = "penetration_fixed"
+        after[finger] = scene.distance(q, geoms)
+    scene.set_state(q, object_pos, object_quat)
+    return AdaptationResult(qpos=q, actions=actions, proximity_before=before, proximity_after=after)
+
+
+# Below this change (rad) between a finger's open and observed poses its
+# closing line has no direction of its own: it closes towards full flexion.
+_STRAIGHT = 0.05
+
+
+def closing_line(
+    scene: GraspScene, qpos: np.ndarray, finger: str
+) -> tuple[Callable[[float], np.ndarray], float]:
+    """A finger's closing line through its pose: ``(path, stop)``.
+
+    ``path(s)`` gives the finger's four joint angles: its open pose at
+    ``s = 0``, its pose in ``qpos`` at ``s = 1``, and beyond, up to ``stop``
+    (>= 1), where the first joint that moves reaches its limit (joints are
+    clipped to their ranges along the way). A finger's open pose is its pose
+    with its flexion joints straight and its abduction kept; the thumb's is
+    straight with its CMC in full palmar abduction (the upper end of its
+    range), the thumb spread away from the palm as a hand opens to grasp.
+    A finger (nearly) straight in ``qpos`` closes towards full flexion.
+    """
+    joints, lo, hi, _ = _chain(scene, finger)
+    current = np.clip(qpos[joints], lo, hi)
+    open_ = np.zeros(4)
+    open_[0] = hi[0] if finger == "thumb" else current[0]
+    open_ = np.clip(open_, lo, hi)
+    direction = current - open_
+    if np.linalg.norm(direction) < _STRAIGHT:
+        direction = np.concatenate([[0.0], hi[1:] - open_[1:]])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        reach = np.where(
+            direction > 0,
+            (hi - open_) / direction,
+            np.where(direction < 0, (lo - open_) / direction, np.inf),
+        )
+    stop = max(1.0, float(np.min(reach)))
+    return (lambda s: np.clip(open_ + s * direction, lo, hi)), stop
+
+
+def reclose_fingers(
+    scene: GraspScene,
+    qpos: np.ndarray,
+    object_pos: np.ndarray,
+    object_quat: np.ndarray,
+    fingers: Sequence[str],
+    config: AdaptationConfig = AdaptationConfig(),
+) -> AdaptationResult:
+    """Re-closes each of ``fingers`` along its closing line until it first touches.
+
+    Each finger (in ``FINGERS`` order) is opened to the open end of its
+    ``closing_line`` and closed along it to the first pose at which its
+    capsules reach ``config.contact_depth`` into the object
+    (``synthesis.closing.first_contact``, on MuJoCo's ``mj_geomDistance``).
+    A finger whose open pose already touches the object, or that never
+    reaches it, is left as it was ("not_reclosed"); fingers not listed are
+    left as they are ("kept").
+    """
+    # Imported here: grab_suite.synthesis imports this module (its generator
+    # adapts the fingers it leaves out of a grasp), and its closing routine is
+    # the one every synthetic grasp was closed with.
+    from grab_suite.synthesis.closing import first_contact
+
+    scene.set_state(qpos, object_pos, object_quat)
+    q = np.array(qpos, dtype=float)
+    actions, before, after = {}, {}, {}
+    for finger in FINGERS:
+        geoms = scene.finger_geoms[finger]
+        joints = _chain(scene, finger)[0]
+        before[finger] = scene.distance(q, geoms)
+        if finger not in fingers:
+            actions[finger] = "kept"
+        else:
+            path, stop = closing_line(scene, q, finger)
+
+            def distance_at(s: float, path=path, joints=joints, geoms=geoms) -> float:
+                trial = q.copy()
+                trial[joints] = path(s)
+                return scene.kinematic_distance(trial, geoms)
+
+            s = first_contact(distance_at, config.contact_depth, start=0.0, stop=stop)
+            if s is None:
+                actions[finger] = "not_reclosed"
+            else:
+                q[joints] = path(s)
+                actions[finger] = "reclosed"
         after[finger] = scene.distance(q, geoms)
     scene.set_state(q, object_pos, object_quat)
     return AdaptationResult(qpos=q, actions=actions, proximity_before=before, proximity_after=after)

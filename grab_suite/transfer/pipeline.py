@@ -15,6 +15,19 @@ For each episode, in the wrist frame at the initial frame:
    centimetres before it settles.) ``joint_force_scale`` multiplies the
    final torques for studies such as the constant-force sweep.
 
+If the adapted grasp fails step 2 or the stand check, the grasp is read
+again from its contact labels (``adaptation.reclose_fingers``): first the
+observed pose with every labelled finger re-closed along its closing line
+onto the surface it approaches, then the adapted pose with its labelled
+fingers re-closed and its thumb where Alg. 3.1 put it. The first reading
+that passes the same checks is kept (``metadata['transfer']['reading']``;
+the readings that failed and why, under ``'readings_failed'``). A finger
+seen hovering or pushed in is put back on the surface it closes onto, and
+one seen closed past a small object (which no local move of Alg. 3.1 brings
+back to its side) is opened and closed onto it again. The retries cost a
+stand check or two, on failures only; a grasp that stands as adapted is
+transferred exactly as before.
+
 The result is stored in the episode (``corrected_qpos``,
 ``initial_joint_forces``, ``transfer_key``, ``metadata['transfer']``). The
 key hashes every parameter that shaped it (contact parameters and transfer
@@ -55,7 +68,7 @@ from grab_suite.data.episode import (
 from grab_suite.entities import FINGERS, Prop
 from grab_suite.geometry import quat_to_mat
 from grab_suite.scene import GraspScene, PropSpec
-from grab_suite.transfer.adaptation import AdaptationConfig, adapt_pose
+from grab_suite.transfer.adaptation import AdaptationConfig, adapt_pose, reclose_fingers
 from grab_suite.transfer.balancing import BalanceConfig, balance_grasp, settled_force_error
 from grab_suite.transfer.force_closure import external_wrench
 
@@ -99,6 +112,9 @@ class TransferConfig:
       static_drift_bound: Largest object drift (m) in that check: a tenth of
         the 2 cm grasp-loss threshold. A grasp that balances to 5% can still
         sit on an unstable equilibrium and creep off; those are kept out.
+      reclose: If the adapted grasp does not stand, try the re-closed
+        readings of the grasp (``adaptation.reclose_fingers``), each held to
+        the same checks.
     """
 
     adaptation: AdaptationConfig = AdaptationConfig()
@@ -107,6 +123,7 @@ class TransferConfig:
     max_force_error: float = 0.25
     static_check_s: float = 1.0
     static_drift_bound: float = 0.002
+    reclose: bool = True
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.overgrip) and self.overgrip >= 1.0):
@@ -232,23 +249,45 @@ def transfer_episode(
     target = _scene_object(episode, prop)
     scene = GraspScene(episode.skeleton, target, params=params, gravity=apparent_g)
     labelled = [f for f, touching in zip(FINGERS, episode.fingers_in_contact) if touching]
+    pose = (episode.object_pos, episode.object_quat)
     adaptation = adapt_pose(
-        scene,
-        episode.initial_qpos,
-        episode.object_pos,
-        episode.object_quat,
-        config.adaptation,
-        in_contact=labelled,
+        scene, episode.initial_qpos, *pose, config.adaptation, in_contact=labelled
     )
-    stood = stand_grasp(
-        scene, adaptation.qpos, episode.object_pos, episode.object_quat, alpha, config
-    )
+    stood = stand_grasp(scene, adaptation.qpos, *pose, alpha, config)
+    reading, used = "adapted", adaptation
+    failed: dict[str, str] = {}
+    if not stood.ok and config.reclose and labelled:
+        first = stood
+        failed["adapted"] = stood.reason.split(":")[0]
+        # (name, pose to re-close, fingers to re-close), tried in order.
+        readings = [
+            ("reclosed", episode.initial_qpos, labelled),
+            ("adapted_reclosed", adaptation.qpos, [f for f in labelled if f != "thumb"]),
+        ]
+        for name, start, fingers in readings:
+            if not fingers:
+                continue
+            candidate = reclose_fingers(scene, start, *pose, fingers, config.adaptation)
+            if "reclosed" not in candidate.actions.values():
+                continue  # nothing moved: no new reading
+            trial = stand_grasp(scene, candidate.qpos, *pose, alpha, config)
+            if trial.ok:
+                stood, reading, used = trial, name, candidate
+                break
+            failed[name] = trial.reason.split(":")[0]
+        if not stood.ok:
+            stood = first  # the adapted grasp's own failure is the one reported
     info: dict[str, Any] = {
         "adaptation": adaptation.actions,
-        "fingers_in_contact_after": list(adaptation.fingers_in_contact),
+        "reading": reading,
+        "fingers_in_contact_after": list(used.fingers_in_contact),
         "overgrip": config.overgrip,
         **stood.info,
     }
+    if reading != "adapted":
+        info["reclosing"] = used.actions
+    if failed:
+        info["readings_failed"] = failed
     key = transfer_key(config, params)
     if not stood.ok:
         info.pop("status", None)
