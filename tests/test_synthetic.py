@@ -18,14 +18,16 @@ from grab_suite.data import (
 from grab_suite.data.episode import INTENTS, OBJECT_NAMES, read_manifest
 from grab_suite.entities import FINGERS, CapsuleHand, GraspArena, make_prop
 from grab_suite.geometry import min_geom_distance
+from grab_suite.scene import GraspScene
 from grab_suite.synthesis import (
     HAND_LENGTH_MM,
     SUBJECT_PERCENTILES,
     SyntheticConfig,
+    generator,
     make_subjects,
     synthesize_episodes,
 )
-from grab_suite.transfer import is_usable, transfer_episodes
+from grab_suite.transfer import is_usable, transfer_episodes, wrist_frame_loads
 
 # One small, one medium and one large object, a woman and two men of
 # different hand sizes, three intents.
@@ -148,3 +150,100 @@ def test_injected_errors_are_real_hover_and_penetration(shipped):
         else:
             assert d < 0.002, (finger, d, size)
     assert set(episode.metadata["injected_errors"]) <= set(FINGERS)
+
+
+def _finger_distance(skeleton, object_name, object_pos, object_quat):
+    """A finger's signed distance to the object at finger angles q, in a scene built here."""
+    hand, prop = CapsuleHand(skeleton), make_prop(object_name)
+    arena = GraspArena()
+    arena.add_free_entity(hand)
+    arena.add_free_entity(prop)
+    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    hand.set_pose(physics, position=np.zeros(3), quaternion=[1, 0, 0, 0])
+    prop.set_pose(physics, position=object_pos, quaternion=object_quat)
+    target = physics.bind(prop.geom).element_id
+
+    def distance(q, finger):
+        physics.bind(hand.joints).qpos = q
+        physics.forward()
+        geoms = [physics.bind(g).element_id for g in hand.finger_geoms(finger)]
+        return min_geom_distance(physics, geoms, target)
+
+    return distance
+
+
+@pytest.mark.parametrize("object_name", ["cube_small", "pyramid_small", "sphere_small"])
+def test_injected_penetration_is_into_the_first_surface_touched(object_name):
+    """A finger is pushed the drawn depth into the surface it touches, not through the object.
+
+    Every contact finger of pinch and tripod grasps of a small object (by
+    three hands) is made to penetrate. In a scene built here, the finger is
+    that deep in the object, and on the way there from its contact pose
+    (joint angles interpolated) it stays inside and gets no deeper: it went
+    into the first surface and not past the middle of the object.
+    """
+    config = SyntheticConfig(hover_probability=0.0, penetration_probability=1.0)
+    lo, hi = config.penetration_range_m
+    subjects = make_subjects()
+    penetrating = 0
+    for index in (0, 7, 15):
+        subject = subjects[index]
+        model = GraspScene(subject.skeleton, object_name)
+        target = generator._grab_target(model, object_name)
+        rng = np.random.default_rng(index)
+        for grasp_type in ("pinch", "tripod"):
+            grasp = generator._synthesize_grasp(model, subject.skeleton, target, grasp_type, rng)
+            if grasp is None:
+                continue
+            observed, errors = generator._inject_errors(model, grasp, config, rng)
+            distance = _finger_distance(
+                subject.skeleton, object_name, grasp["object_pos"], grasp["object_quat"]
+            )
+            for finger in grasp["contacts"]:
+                joints = slice(4 * FINGERS.index(finger), 4 * FINGERS.index(finger) + 4)
+                contact, pose = grasp["qpos"][joints], observed[joints]
+                if finger not in errors:  # its path never gets that deep: left on the surface
+                    assert np.array_equal(pose, contact), (subject.id, grasp_type, finger)
+                    continue
+                kind, depth = errors[finger]
+                assert kind == "penetrate" and lo <= depth <= hi
+                case = (subject.id, grasp_type, finger, depth)
+                assert distance(observed, finger) == pytest.approx(-depth, abs=5e-5), case
+                q = observed.copy()
+                for t in np.linspace(0.0, 1.0, 21)[1:-1]:
+                    q[joints] = contact + t * (pose - contact)
+                    assert -depth - 2e-4 <= distance(q, finger) <= 0.0, (*case, t)
+                penetrating += 1
+    assert penetrating >= 6
+
+
+@pytest.mark.parametrize(("subject", "object_name", "intent"), SAMPLE)
+def test_grasp_is_accepted_under_the_load_transfer_applies(
+    monkeypatch, subject, object_name, intent
+):
+    """The generator's stand check uses the episode trajectory's first-frame load.
+
+    That is the apparent gravity and angular acceleration ``wrist_frame_loads``
+    gives transfer for the episode as written to a file, exactly; it is not
+    gravity alone (the trajectory starts accelerating).
+    """
+    loads = []
+    stands = generator._stands
+
+    def spy(*args):
+        loads.append(args[2:])
+        return stands(*args)
+
+    monkeypatch.setattr(generator, "_stands", spy)
+    subjects = make_subjects()
+    episode = generator.synthesize_episode(subjects[subject], object_name, intent)
+    written = stored(episode)
+    assert np.array_equal(written.wrist_pos, episode.wrist_pos)
+    assert np.array_equal(written.wrist_quat, episode.wrist_quat)
+    gravity, alpha = wrist_frame_loads(written, np.array([0.0, 0.0, -9.80665]))
+    accepted = loads[-1]
+    np.testing.assert_array_equal(accepted[0], gravity)
+    assert len(accepted) == 2
+    np.testing.assert_array_equal(accepted[1], alpha)
+    # The inertial part is there: |g - a| differs from |g| (0.2-1.5 m/s^2 of a).
+    assert abs(np.linalg.norm(gravity) - 9.80665) > 1e-3 or np.linalg.norm(alpha) > 1e-3

@@ -77,8 +77,10 @@ CACHE_ENV_VAR = "GRAB_SUITE_CACHE"
 # generator or this module's use of transfer changes what a prop's episodes
 # are, or the key or the entry's layout changes (2: key from the prop's
 # numbers, entry.json with file digests; 3: subjects span the hand-size
-# percentiles, with a speed factor, and their grasps stand in MuJoCo).
-CACHE_VERSION = 3
+# percentiles, with a speed factor, and their grasps stand in MuJoCo; 4: the
+# grasps stand under their trajectory's first-frame load, and an injected
+# penetration goes into the surface first touched).
+CACHE_VERSION = 4
 # Subjects per prop in ``synthesize_for_prop``: two (a woman and a man of
 # ``make_subjects``, both at the median hand size) x the four GRAB intents,
 # eight attempts, of which about 60% transfer as usable grasps for a medium

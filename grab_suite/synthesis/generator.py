@@ -61,6 +61,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
+from grab_suite import physics_defaults
 from grab_suite.data.episode import (
     INTENTS,
     OBJECT_NAMES,
@@ -86,7 +87,7 @@ from grab_suite.transfer.force_closure import (
     object_contacts,
     solve_force_closure,
 )
-from grab_suite.transfer.pipeline import DEFAULT_OVERGRIP, stand_grasp
+from grab_suite.transfer.pipeline import DEFAULT_OVERGRIP, stand_grasp, trajectory_loads
 
 __all__ = [
     "GRASP_TYPES",
@@ -173,7 +174,8 @@ _POWER_OFFSETS = (
     (0.02, -0.03),
 )
 _CONTACT_DEPTH = 0.0005
-_GRAVITY = np.array([0.0, 0.0, -9.80665])  # standard gravity (ISO 80000-3)
+# Transfer's gravity (standard gravity, ISO 80000-3), the load of its stand check.
+_GRAVITY = np.asarray(physics_defaults.DEFAULT.gravity)
 # Starting wrist orientations tried per grasp before the next grasp type.
 _ORIENTATION_TRIES = 16
 # Grasp attempts per episode, each ending in a full stand check (balancing
@@ -666,7 +668,15 @@ def _synthesize_grasp(
 def _inject_errors(
     model: GraspScene, grasp: dict, config: SyntheticConfig, rng: np.random.Generator
 ) -> tuple[np.ndarray, dict[str, list]]:
-    """Moves contact fingers to hovering or penetrating poses, as mocap does."""
+    """Moves contact fingers to hovering or penetrating poses, as mocap does.
+
+    A hovering finger is opened along its closing path until it is the drawn
+    gap off the object; a penetrating one is closed on from its contact until
+    it is the drawn depth into the surface it touches (``first_contact``), as
+    a mocap finger sinks a few millimetres into a surface. A finger whose
+    path never takes it that deep into the object (one that grazes an edge,
+    or stops just past its contact) stays on the surface, with no error.
+    """
     q = grasp["qpos"].copy()
     errors = {}
     for finger, s in grasp["contacts"].items():
@@ -680,7 +690,17 @@ def _inject_errors(
             errors[finger] = ["hover", round(gap, 6)]
         elif u < config.hover_probability + config.penetration_probability:
             depth = rng.uniform(*config.penetration_range_m)
-            s_err = _solve_for_distance(model, q, finger, path, s, closed_end, -depth)
+            # Into the surface the finger first touches: the first s past
+            # its contact at which it is ``depth`` in. (Its contact distance
+            # is that to the nearest surface, so past the middle of a small
+            # object it shrinks again and turns positive beyond the far
+            # side: bisecting the rest of the path would end there.)
+            found = first_contact(
+                _path_distance(model, q, finger, path), depth, start=s, stop=closed_end
+            )
+            if found is None:
+                continue  # it never gets that deep (it grazes the object): left on it
+            s_err = found
             errors[finger] = ["penetrate", round(depth, 6)]
         else:
             continue
@@ -700,16 +720,72 @@ def _supporting_orientation(rng: np.random.Generator) -> Rotation:
     )
 
 
-def _stands(model: GraspScene, grasp: dict, gravity: np.ndarray) -> bool:
-    """Whether the true grasp balances and stands still in MuJoCo (``stand_grasp``)."""
+def _stands(
+    model: GraspScene, grasp: dict, gravity: np.ndarray, angular_acceleration: np.ndarray
+) -> bool:
+    """Whether the true grasp balances and stands still in MuJoCo (``stand_grasp``).
+
+    ``gravity`` (apparent gravity) and ``angular_acceleration`` are the
+    wrist-frame load of the episode's trajectory at its first frame, the load
+    its transfer stands the grasp under (``trajectory_loads``).
+    """
     saved = model.physics.model.opt.gravity.copy()
     model.physics.model.opt.gravity[:] = gravity
     try:
         return stand_grasp(
-            model, grasp["qpos"], grasp["object_pos"], grasp["object_quat"], np.zeros(3)
+            model,
+            grasp["qpos"],
+            grasp["object_pos"],
+            grasp["object_quat"],
+            np.asarray(angular_acceleration),
         ).ok
     finally:
         model.physics.model.opt.gravity[:] = saved
+
+
+@dataclasses.dataclass(frozen=True)
+class _Wrist:
+    """An episode's wrist samples, their smoothed trajectory and its first-frame load."""
+
+    pos: np.ndarray
+    quat: np.ndarray
+    trajectory: WristTrajectory
+    gravity: np.ndarray
+    angular_acceleration: np.ndarray
+
+
+def _wrist(
+    intent: str,
+    start_rot: Rotation,
+    subject: Subject,
+    config: SyntheticConfig,
+    rng: np.random.Generator,
+) -> _Wrist:
+    """The wrist movement of an episode starting in ``start_rot``, drawn from ``rng``.
+
+    The samples are rounded as an episode file stores them (float32, format
+    2 of ``grab_suite.data.episode``) and the episode keeps them so, so the
+    load computed here is the one transfer computes, from memory or the file.
+    """
+    start_pos = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.25, 0.35)])
+    clean_pos, clean_quat = wrist_motion(
+        intent, start_pos, start_rot, config.frame_rate, rng, speed_factor=subject.speed_factor
+    )
+    wrist_pos, wrist_quat = add_wobble(
+        clean_pos,
+        clean_quat,
+        rng,
+        frame_rate=config.frame_rate,
+        position_sd_m=config.position_wobble_m,
+        orientation_sd_deg=config.orientation_wobble_deg,
+        tremor_amplitude_m=config.tremor_amplitude_m,
+    )
+    wrist_quat = wrist_quat / np.linalg.norm(wrist_quat, axis=1, keepdims=True)
+    pos = wrist_pos.astype(np.float32).astype(np.float64)
+    quat = wrist_quat.astype(np.float32).astype(np.float64)
+    trajectory = WristTrajectory.from_samples(np.arange(len(pos)) / config.frame_rate, pos, quat)
+    gravity, alpha = trajectory_loads(trajectory, _GRAVITY)
+    return _Wrist(pos, quat, trajectory, gravity, alpha)
 
 
 def _holds(model: GraspScene, grasp: dict, gravity: np.ndarray) -> bool:
@@ -796,14 +872,16 @@ def synthesize_episode(
     rng.shuffle(options)
     # People orient the hand so that the grasp holds: a grasp and a starting
     # wrist orientation are accepted together once the true (error-free)
-    # grasp holds the object against gravity in that orientation: first the
-    # force-closure SOCP with transfer's 20% friction margin (cheap), then
-    # transfer's own balancing and 1 s still-wrist check (``stand_grasp``),
-    # so that the grasp stands in MuJoCo as a person's grasp stands in life.
-    # Each attempt makes a fresh grasp (a new object roll about the
-    # opposition axis) of the next grasp type in turn, finds a wrist
-    # orientation in which it passes the SOCP, then runs the stand check.
-    grasp, start_rot = None, None
+    # grasp holds the object in that orientation: first the force-closure
+    # SOCP with transfer's 20% friction margin against gravity (cheap), then
+    # transfer's own balancing and 1 s still-wrist check (``stand_grasp``)
+    # under the load transfer will apply, that of the wrist trajectory's
+    # first frame, so that the grasp stands in MuJoCo as a person's grasp
+    # stands in life. Each attempt makes a fresh grasp (a new object roll
+    # about the opposition axis) of the next grasp type in turn, finds a wrist
+    # orientation in which it passes the SOCP, draws the wrist movement from
+    # there, then runs the stand check.
+    grasp, start_rot, wrist = None, None, None
     order = [*options, "power"] if "power" not in options else options
     for attempt in range(_STAND_CHECKS):
         grasp_type = order[attempt % len(order)]
@@ -823,10 +901,15 @@ def synthesize_episode(
                 break
         else:
             continue
-        if _stands(model, candidate, gravity):
+        # The wrist trajectory starts from this orientation; the grasp must
+        # stand under the load transfer will stand it under: the apparent
+        # gravity g - a and the angular acceleration at the trajectory's first
+        # frame (the smoothing spline's, a few tenths of a g), not gravity alone.
+        wrist = _wrist(intent, start_rot, subject, config, rng)
+        if _stands(model, candidate, wrist.gravity, wrist.angular_acceleration):
             grasp = candidate
             break
-    if grasp is None:
+    if grasp is None or wrist is None:
         raise RuntimeError(f"no grasp that holds found for {subject.id} / {object_name}")
     observed_q, errors = _inject_errors(model, grasp, config, rng)
 
@@ -835,23 +918,7 @@ def synthesize_episode(
     noisy = keypoints + rng.normal(0.0, config.keypoint_noise_m, keypoints.shape)
     noisy[0] = 0.0  # the wrist is the frame's origin
     fit = fit_joint_angles(subject.skeleton, noisy)
-
-    start_pos = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.25, 0.35)])
-    clean_pos, clean_quat = wrist_motion(
-        intent, start_pos, start_rot, config.frame_rate, rng, speed_factor=subject.speed_factor
-    )
-    wrist_pos, wrist_quat = add_wobble(
-        clean_pos,
-        clean_quat,
-        rng,
-        frame_rate=config.frame_rate,
-        position_sd_m=config.position_wobble_m,
-        orientation_sd_deg=config.orientation_wobble_deg,
-        tremor_amplitude_m=config.tremor_amplitude_m,
-    )
-    trajectory = WristTrajectory.from_samples(
-        np.arange(len(wrist_pos)) / config.frame_rate, wrist_pos, wrist_quat
-    )
+    trajectory = wrist.trajectory
     fingers = np.array([f in grasp["contacts"] or f in grasp["adapted_contacts"] for f in FINGERS])
     metadata = {
         "generator": "grab_suite.synthesis",
@@ -889,8 +956,8 @@ def synthesize_episode(
         initial_qpos=fit.qpos,
         object_pos=grasp["object_pos"],
         object_quat=grasp["object_quat"] / np.linalg.norm(grasp["object_quat"]),
-        wrist_pos=wrist_pos,
-        wrist_quat=wrist_quat / np.linalg.norm(wrist_quat, axis=1, keepdims=True),
+        wrist_pos=wrist.pos,
+        wrist_quat=wrist.quat,
         fingers_in_contact=fingers,
         fit_error_mm=1e3 * fit.rms_error_m,
         metadata=metadata,

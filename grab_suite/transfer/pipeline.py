@@ -65,6 +65,7 @@ from grab_suite.data.episode import (
     read_manifest,
     write_episode_dir,
 )
+from grab_suite.data.trajectory import WristTrajectory
 from grab_suite.entities import FINGERS, Prop
 from grab_suite.geometry import quat_to_mat
 from grab_suite.scene import GraspScene, PropSpec
@@ -78,6 +79,7 @@ __all__ = [
     "TransferConfig",
     "is_usable",
     "stand_grasp",
+    "trajectory_loads",
     "transfer_directory",
     "transfer_episode",
     "transfer_episodes",
@@ -152,7 +154,13 @@ def is_usable(episode: Episode, key: str | None = None) -> bool:
 
 def wrist_frame_loads(episode: Episode, gravity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Apparent gravity g - a and angular acceleration at the first frame, in the wrist frame."""
-    trajectory = episode_trajectory(episode)
+    return trajectory_loads(episode_trajectory(episode), gravity)
+
+
+def trajectory_loads(
+    trajectory: WristTrajectory, gravity: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``wrist_frame_loads`` of a smoothed wrist trajectory (its start, wrist frame)."""
     rot = quat_to_mat(trajectory.quaternion(trajectory.start))
     accel = trajectory.acceleration(trajectory.start)
     alpha = trajectory.angular_acceleration(trajectory.start)
