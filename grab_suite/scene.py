@@ -27,7 +27,7 @@ from lxml import etree
 
 from grab_suite import physics_defaults
 from grab_suite.entities import FINGERS, CapsuleHand, GraspArena, HandSkeleton, Prop, make_prop
-from grab_suite.entities.kinematics import joint_ranges
+from grab_suite.entities.kinematics import joint_axes, joint_ranges
 from grab_suite.geometry import min_geom_distance
 
 __all__ = ["GraspScene", "PropSpec"]
@@ -197,6 +197,7 @@ class GraspScene:
         self.hand_geoms = [*self.palm_geoms, *(g for f in FINGERS for g in self.finger_geoms[f])]
         self.dofs = np.array(self.joints.dofadr)  # qvel indices of the 20 finger joints
         self.ranges = joint_ranges(skeleton)
+        self.axes = joint_axes(skeleton)  # (20, 3), for forward_kinematics
         self.force_limits = self.hand.force_limits
 
     def finger_of_geom(self, geom: int) -> str | None:

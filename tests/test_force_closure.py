@@ -5,6 +5,8 @@ Every scene is a tiny MJCF model with condim-6 contacts and an elliptic cone
 real MuJoCo contacts.
 """
 
+import dataclasses
+
 import mujoco
 import numpy as np
 import pytest
@@ -144,6 +146,31 @@ def test_off_centre_pinch_needs_torsional_friction():
     centre, wrench = _com_and_wrench(physics)
     result = solve_force_closure(_contacts(physics, "left", "right"), centre, wrench)
     assert not result.feasible and "infeasible" in result.reason
+
+
+def test_reused_problem_answers_exactly_as_a_fresh_one():
+    # solve_force_closure compiles one parametrised problem per contact layout
+    # and reuses it; a result must not depend on what was solved before it
+    # (synthesis must not depend on how jobs fall onto worker processes).
+    from grab_suite.transfer import force_closure
+
+    physics = _pinch("cube_sphere_tips", offset=0.01)
+    contacts = _contacts(physics, "left", "right")
+    centre, wrench = _com_and_wrench(physics, acceleration=(0.0, 0.0, 2.0))
+    force_closure._socp.cache_clear()
+    cold = solve_force_closure(contacts, centre, wrench)
+    # Other data through the same cached problem (another load, friction
+    # halved), and another layout (condim 3), then the first question again.
+    halved = [dataclasses.replace(c, friction=0.5 * c.friction) for c in contacts]
+    other = solve_force_closure(halved, centre, 2.0 * wrench)
+    physics3 = _pinch("cube_sphere_tips", condim=3)
+    solve_force_closure(_contacts(physics3, "left", "right"), *_com_and_wrench(physics3))
+    warm = solve_force_closure(contacts, centre, wrench)
+    assert force_closure._socp.cache_info().hits >= 2
+    assert cold.feasible and other.feasible
+    assert other.total_normal_force > 2.0 * cold.total_normal_force  # half the friction
+    np.testing.assert_array_equal(warm.forces, cold.forces)
+    assert warm.total_normal_force == cold.total_normal_force
 
 
 def test_single_finger_cannot_hold_against_gravity():

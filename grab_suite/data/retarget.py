@@ -18,7 +18,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from grab_suite.entities import FINGERS, HandSkeleton
-from grab_suite.entities.kinematics import forward_kinematics, joint_axes, joint_ranges
+from grab_suite.entities.kinematics import finger_keypoints, joint_axes, joint_ranges
 from grab_suite.entities.skeleton import KEYPOINT_NAMES
 
 __all__ = ["FitResult", "fit_joint_angles", "wrist_frame"]
@@ -93,19 +93,16 @@ def fit_joint_angles(skeleton: HandSkeleton, target: np.ndarray) -> FitResult:
         moved = slice(2 + 4 * f, 5 + 4 * f)  # the finger's three distal keypoints
         lower, upper = ranges[joints, 0], ranges[joints, 1]
 
-        def residual(q, joints=joints, moved=moved):
-            full = np.zeros(20)
-            full[joints] = q
-            return (forward_kinematics(skeleton, full, axes)[moved] - target[moved]).ravel()
+        finger = FINGERS[f]
 
-        def jacobian(q, joints=joints, moved=moved):
+        def residual(q, finger=finger, moved=moved):
+            return (finger_keypoints(skeleton, finger, q, axes)[1:] - target[moved]).ravel()
+
+        def jacobian(q, finger=finger):
             # Central differences of all four joints in one batched call
             # (truncation error ~h^2, far below the fit's tolerance).
-            full = np.zeros((8, 20))
-            full[:, joints] = q
-            full[np.arange(4), np.arange(4) + joints.start] += _JAC_STEP
-            full[np.arange(4, 8), np.arange(4) + joints.start] -= _JAC_STEP
-            kp = forward_kinematics(skeleton, full, axes)[:, moved].reshape(8, -1)
+            steps = np.concatenate([np.eye(4), -np.eye(4)]) * _JAC_STEP
+            kp = finger_keypoints(skeleton, finger, q + steps, axes)[:, 1:].reshape(8, -1)
             return ((kp[:4] - kp[4:]) / (2 * _JAC_STEP)).T
 
         best = None

@@ -16,6 +16,7 @@ abduction axes lie along the palmar normal.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -128,16 +129,38 @@ def _orthogonal(v: np.ndarray, to: np.ndarray, what: str) -> np.ndarray:
     return _unit(v - np.dot(v, to) * to, what)
 
 
+@dataclasses.dataclass(frozen=True)
+class _SpecsKey:
+    """Cache key of :func:`joint_specs`: the rest pose's bytes and the limits."""
+
+    keypoints: bytes
+    force_limits: tuple[tuple[str, float], ...]
+    skeleton: HandSkeleton = dataclasses.field(compare=False, hash=False)
+
+
 def joint_specs(
     skeleton: HandSkeleton, force_limits: Mapping[str, float] = DEFAULT_FORCE_LIMITS
 ) -> dict[str, list[JointSpec]]:
     """Joint axes, ranges and motor limits for each finger, in the wrist frame.
 
     The first two specs of a finger act at its proximal body (in that order),
-    the third and fourth at its middle and distal bodies.
+    the third and fourth at its middle and distal bodies. Results are cached
+    by the rest pose's keypoints (synthesis and retargeting ask for the same
+    hand's axes thousands of times); each call returns fresh lists.
     """
+    key = _SpecsKey(
+        keypoints=np.ascontiguousarray(skeleton.keypoints, dtype=np.float64).tobytes(),
+        force_limits=tuple(sorted((k, float(v)) for k, v in force_limits.items())),
+        skeleton=skeleton,
+    )
+    return {finger: list(specs) for finger, specs in _joint_specs(key).items()}
+
+
+@functools.lru_cache(maxsize=256)
+def _joint_specs(key: _SpecsKey) -> dict[str, tuple[JointSpec, ...]]:
+    skeleton, force_limits = key.skeleton, dict(key.force_limits)
     palmar = skeleton.palmar_normal  # out of the palm: -z for the default hand
-    specs: dict[str, list[JointSpec]] = {}
+    specs: dict[str, tuple[JointSpec, ...]] = {}
     for finger in FINGERS:
         names = FINGER_JOINT_KEYPOINTS[finger]
         kp = [skeleton.keypoint(f"{finger}_{n}") for n in names]
@@ -162,7 +185,7 @@ def joint_specs(
         for k in (1, 2):
             d = _unit(kp[k + 1] - kp[k], f"{finger} segment {k}")
             axes.append(_unit(np.cross(d, _orthogonal(towards, d, finger)), finger))
-        specs[finger] = [
+        specs[finger] = tuple(
             JointSpec(
                 name=f"{finger}_{kind}",
                 axis=tuple(float(a) for a in axis),
@@ -170,7 +193,7 @@ def joint_specs(
                 force_limit=float(force_limits[kind]),
             )
             for kind, axis in zip(kinds, axes)
-        ]
+        )
     return specs
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from grab_suite.entities.capsule_hand import joint_specs
 from grab_suite.entities.skeleton import FINGERS, HandSkeleton
 
-__all__ = ["forward_kinematics", "joint_axes", "joint_ranges"]
+__all__ = ["finger_keypoints", "forward_kinematics", "joint_axes", "joint_ranges"]
 
 
 def joint_axes(skeleton: HandSkeleton) -> np.ndarray:
@@ -52,22 +52,58 @@ def forward_kinematics(
     axes = joint_axes(skeleton) if axes is None else axes
     batch = qpos.shape[:-1]
     q = qpos.reshape(-1, 20)
-    kp = skeleton.keypoints
     out = np.empty((q.shape[0], 21, 3))
-    out[:, 0] = kp[0]
-    rots = _rotations(axes, q)  # (n, 20, 3, 3), every joint at once
+    out[:, 0] = skeleton.keypoints[0]
     for f in range(5):
-        j = 4 * f
-        base = 1 + 4 * f  # index of the finger's first keypoint (MCP / CMC)
-        rot = rots[:, j] @ rots[:, j + 1]
-        pos = np.broadcast_to(kp[base], (q.shape[0], 3)).copy()
-        out[:, base] = pos
-        for k in range(1, 4):
-            pos = pos + np.einsum("nij,j->ni", rot, kp[base + k] - kp[base + k - 1])
-            out[:, base + k] = pos
-            if k < 3:
-                rot = rot @ rots[:, j + 1 + k]
+        out[:, 1 + 4 * f : 5 + 4 * f] = _chain(skeleton, f, q[:, 4 * f : 4 * f + 4], axes)
     return out.reshape(*batch, 21, 3)
+
+
+def finger_keypoints(
+    skeleton: HandSkeleton, finger: str, qpos: np.ndarray, axes: np.ndarray | None = None
+) -> np.ndarray:
+    """The four keypoints of one finger (MCP / CMC to tip) from its own joint angles.
+
+    Equal to ``forward_kinematics(...)[..., 1 + 4 f : 5 + 4 f, :]`` for the
+    finger's index f, at a fifth of its cost: a finger's keypoints depend on
+    its four joints only.
+
+    Args:
+      skeleton: The rest pose.
+      finger: One of ``FINGERS``.
+      qpos: (..., 4) the finger's joint angles in rad, in joint order.
+      axes: (20, 3) all joint axes (see :func:`forward_kinematics`).
+
+    Returns:
+      (..., 4, 3) keypoints in the wrist frame.
+    """
+    if finger not in FINGERS:
+        raise ValueError(f"unknown finger {finger!r}; valid: {', '.join(FINGERS)}")
+    qpos = np.asarray(qpos, dtype=np.float64)
+    if qpos.shape[-1] != 4:
+        raise ValueError(f"qpos must have 4 joint angles in its last axis, got {qpos.shape}")
+    axes = joint_axes(skeleton) if axes is None else axes
+    batch = qpos.shape[:-1]
+    out = _chain(skeleton, FINGERS.index(finger), qpos.reshape(-1, 4), axes)
+    return out.reshape(*batch, 4, 3)
+
+
+def _chain(skeleton: HandSkeleton, f: int, q: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """(n, 4, 3) keypoints of finger ``f`` from its (n, 4) joint angles."""
+    kp = skeleton.keypoints
+    j = 4 * f
+    base = 1 + j  # index of the finger's first keypoint (MCP / CMC)
+    rots = _rotations(axes[j : j + 4], q)  # (n, 4, 3, 3)
+    out = np.empty((q.shape[0], 4, 3))
+    rot = rots[:, 0] @ rots[:, 1]
+    pos = np.broadcast_to(kp[base], (q.shape[0], 3)).copy()
+    out[:, 0] = pos
+    for k in range(1, 4):
+        pos = pos + np.einsum("nij,j->ni", rot, kp[base + k] - kp[base + k - 1])
+        out[:, k] = pos
+        if k < 3:
+            rot = rot @ rots[:, 1 + k]
+    return out
 
 
 def _rotations(axes: np.ndarray, angles: np.ndarray) -> np.ndarray:

@@ -367,7 +367,23 @@ def _closing_path(model: GraspScene, finger: str, thumb_closed: np.ndarray):
 
 
 def _thumb_opposition(skeleton: HandSkeleton, fingers: Sequence[str], s: float) -> np.ndarray:
-    """Thumb angles that bring its tip to the participating fingertips' centroid."""
+    """Thumb angles that bring its tip to the participating fingertips' centroid.
+
+    A pure function of the hand's rest pose, the fingers and s, asked for on
+    every grasp attempt: solved once per process for each.
+    """
+    key = (skeleton.keypoints.tobytes(), tuple(fingers), float(s))
+    if key not in _OPPOSITION_CACHE:
+        if len(_OPPOSITION_CACHE) >= 1024:
+            _OPPOSITION_CACHE.clear()
+        _OPPOSITION_CACHE[key] = _solve_thumb_opposition(skeleton, fingers, s)
+    return _OPPOSITION_CACHE[key].copy()
+
+
+_OPPOSITION_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def _solve_thumb_opposition(skeleton: HandSkeleton, fingers: Sequence[str], s: float) -> np.ndarray:
     ranges = joint_ranges(skeleton)
     axes = joint_axes(skeleton)
     q = np.zeros(20)
@@ -403,7 +419,7 @@ def _path_distance(
     def dist(s: float) -> float:
         trial = q.copy()
         trial[4 * f : 4 * f + 4] = path(s)
-        return model.distance(trial, geoms)
+        return model.kinematic_distance(trial, geoms)
 
     return dist
 
@@ -560,19 +576,18 @@ def _synthesize_grasp(
         tips = [KEYPOINT_NAMES.index(f"{f}_tip") for f in fingers if f != "thumb"]
         thumb_tip = KEYPOINT_NAMES.index("thumb_tip")
         needed = size + 2 * skeleton.radii[3] + 0.004
-        best = None
-        for s in np.linspace(0.0, 1.0, 41):
-            trial = q.copy()
-            for finger in fingers:
-                f = FINGERS.index(finger)
-                trial[4 * f : 4 * f + 4] = _closing_path(model, finger, thumb_closed)(s)
-            kp = forward_kinematics(skeleton, trial)
-            a, b = kp[thumb_tip], kp[tips].mean(axis=0)
-            if np.linalg.norm(a - b) >= needed:
-                best = (a, b)
-        if best is None:
+        fractions = np.linspace(0.0, 1.0, 41)
+        trials = np.zeros((fractions.size, 20))
+        for finger in fingers:
+            f = FINGERS.index(finger)
+            path = _closing_path(model, finger, thumb_closed)
+            trials[:, 4 * f : 4 * f + 4] = [path(s) for s in fractions]
+        kp = forward_kinematics(skeleton, trials, model.axes)
+        ends, centroids = kp[:, thumb_tip], kp[:, tips].mean(axis=1)
+        wide = np.flatnonzero(np.linalg.norm(ends - centroids, axis=1) >= needed)
+        if wide.size == 0:
             return None
-        a, b = best
+        a, b = ends[wide[-1]], centroids[wide[-1]]
         pos = 0.5 * (a + b)
         quat = _object_quat(target, b - a, rng)
     model.place(pos, quat)
@@ -629,7 +644,7 @@ def _synthesize_grasp(
         distances = []
         for pose in poses:
             q[joints] = pose
-            distances.append(model.distance(q, model.finger_geoms[finger]))
+            distances.append(model.kinematic_distance(q, model.finger_geoms[finger]))
         clear = [i for i, d in enumerate(distances) if d > margin]
         outside = [i for i, d in enumerate(distances) if d >= 0.0]
         if not (clear or outside):
@@ -638,7 +653,7 @@ def _synthesize_grasp(
     near = [
         f
         for f in FINGERS
-        if f not in contacts and model.distance(q, model.finger_geoms[f]) <= margin
+        if f not in contacts and model.kinematic_distance(q, model.finger_geoms[f]) <= margin
     ]
     touching: list[str] = []
     if near:

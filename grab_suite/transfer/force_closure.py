@@ -38,6 +38,7 @@ Conventions (all checked against MuJoCo in ``tests/test_force_closure.py``):
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -263,27 +264,52 @@ def external_wrench(
     return np.concatenate([force, torque])
 
 
-def _cone_constraints(x: cp.Variable, contacts: Sequence[ContactFrame]) -> list[cp.Constraint]:
-    """Elliptic friction cones K (thesis Eq. 2.4 / 3.5) on the stacked forces x.
+@dataclasses.dataclass(frozen=True)
+class _Socp:
+    """The SOCP of Eq. 3.9 for one contact layout, with its data as parameters.
 
+    cvxpy compiles a parametrised (DPP) problem once and then maps new
+    parameter values straight to the solver's matrices, which for these
+    small problems is ~6x faster than building and canonicalising a fresh
+    problem per call (transfer and synthesis solve thousands).
+    """
+
+    problem: cp.Problem
+    x: cp.Variable
+    grasp_map: cp.Parameter
+    wrench: cp.Parameter
+    inverse_friction: tuple[cp.Parameter | None, ...]
+
+
+@functools.lru_cache(maxsize=128)
+def _socp(active: tuple[tuple[bool, ...], ...]) -> _Socp:
+    """The problem for contacts whose friction components ``active`` are > 0.
+
+    Elliptic friction cones K (thesis Eq. 2.4 / 3.5) on the stacked forces x:
     f_n >= sqrt(sum_k (f_k / mu_k)^2) over the components with mu_k > 0; a
     component with mu_k = 0 is fixed at 0 (the limit of the cone as mu_k -> 0).
     """
-    constraints = []
-    for i, c in enumerate(contacts):
+    n = len(active)
+    x = cp.Variable(CONTACT_DIM * n)
+    g = cp.Parameter((6, CONTACT_DIM * n))
+    wrench = cp.Parameter(6)
+    constraints = [g @ x == -wrench]
+    inverse: list[cp.Parameter | None] = []
+    for i, mask in enumerate(active):
         base = CONTACT_DIM * i
-        mu = np.asarray(c.friction, dtype=float)
-        active = np.flatnonzero(mu > 0.0)
-        inactive = np.flatnonzero(mu <= 0.0)
-        normal = x[base]
-        if inactive.size:
-            constraints.append(x[base + 1 + inactive] == 0.0)
-        if active.size:
-            scaled = cp.multiply(1.0 / mu[active], x[base + 1 + active])
-            constraints.append(cp.SOC(normal, scaled))
+        on = np.flatnonzero(mask)
+        off = np.flatnonzero(~np.asarray(mask, dtype=bool))
+        if off.size:
+            constraints.append(x[base + 1 + off] == 0.0)
+        if on.size:
+            scale = cp.Parameter(on.size, nonneg=True)
+            constraints.append(cp.SOC(x[base], cp.multiply(scale, x[base + 1 + on])))
+            inverse.append(scale)
         else:
-            constraints.append(normal >= 0.0)
-    return constraints
+            constraints.append(x[base] >= 0.0)
+            inverse.append(None)
+    problem = cp.Problem(cp.Minimize(cp.sum(x[::CONTACT_DIM])), constraints)
+    return _Socp(problem, x, g, wrench, tuple(inverse))
 
 
 def solve_force_closure(
@@ -329,13 +355,16 @@ def solve_force_closure(
     if n == 0:
         return failed("no contacts: nothing can balance the wrench")
     g = grasp_map(contacts, centre)
-    x = cp.Variable(CONTACT_DIM * n)
-    normals = x[::CONTACT_DIM]
-    problem = cp.Problem(
-        cp.Minimize(cp.sum(normals)), [g @ x == -wrench, *_cone_constraints(x, contacts)]
-    )
+    friction = [np.asarray(c.friction, dtype=float) for c in contacts]
+    socp = _socp(tuple(tuple(bool(m) for m in mu > 0.0) for mu in friction))
+    socp.grasp_map.value = g
+    socp.wrench.value = wrench
+    for scale, mu in zip(socp.inverse_friction, friction):
+        if scale is not None:
+            scale.value = 1.0 / mu[mu > 0.0]
+    problem, x = socp.problem, socp.x
     try:
-        problem.solve(solver=cp.CLARABEL, **dict(solver_options or {}))
+        problem.solve(solver=cp.CLARABEL, **{"warm_start": False, **dict(solver_options or {})})
     except cp.SolverError as error:
         return failed(f"solver error: {error}")
     if problem.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
