@@ -212,8 +212,18 @@ class GraspScene:
         return self.dofs[4 * f : 4 * f + 4]
 
     def set_state(self, qpos: np.ndarray, object_pos: np.ndarray, object_quat: np.ndarray) -> None:
-        """Finger angles and object pose (wrist frame); velocities zero; then forward."""
-        self.physics.data.qvel[:] = 0
+        """Finger angles and object pose (wrist frame); velocities zero; then forward.
+
+        The constraint solver's warm start and the clock are cleared too, so
+        that what follows does not depend on what the scene simulated before
+        (a stand check leaves its last accelerations in ``qacc_warmstart``,
+        from which the next ``forward`` would start its solve): a scene reused
+        for several grasps answers as a fresh one.
+        """
+        data = self.physics.data
+        data.qvel[:] = 0
+        data.qacc_warmstart[:] = 0
+        data.time = 0.0
         self.joints.qpos = qpos
         self.prop.set_pose(self.physics, position=object_pos, quaternion=object_quat)
         self.physics.forward()

@@ -247,3 +247,26 @@ def test_grasp_is_accepted_under_the_load_transfer_applies(
     np.testing.assert_array_equal(accepted[1], alpha)
     # The inertial part is there: |g - a| differs from |g| (0.2-1.5 m/s^2 of a).
     assert abs(np.linalg.norm(gravity) - 9.80665) > 1e-3 or np.linalg.norm(alpha) > 1e-3
+
+
+def test_a_scene_reused_across_episodes_gives_the_episodes_of_fresh_scenes():
+    # Synthesis compiles one scene per subject and object and makes that
+    # pair's episodes in it, one intent after another; an episode must not
+    # depend on what the scene simulated before (the stand checks leave the
+    # solver's warm start behind), or a job would differ between a full run
+    # and a run of that job alone. With the warm start carried over, the
+    # first subject's "use" grasp of the large cylinder failed after the
+    # other intents and succeeded alone.
+    config = SyntheticConfig()
+    subject = make_subjects(config)[0]
+    scene = GraspScene(subject.skeleton, "cylinder_large")
+    shared = {}
+    for intent in INTENTS:
+        try:
+            shared[intent] = generator.synthesize_episode(
+                subject, "cylinder_large", intent, config, model=scene
+            )
+        except RuntimeError:
+            shared[intent] = None
+    fresh = generator.synthesize_episode(subject, "cylinder_large", "use", config)
+    assert shared["use"] == fresh

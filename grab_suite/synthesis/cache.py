@@ -79,8 +79,9 @@ CACHE_ENV_VAR = "GRAB_SUITE_CACHE"
 # numbers, entry.json with file digests; 3: subjects span the hand-size
 # percentiles, with a speed factor, and their grasps stand in MuJoCo; 4: the
 # grasps stand under their trajectory's first-frame load, and an injected
-# penetration goes into the surface first touched).
-CACHE_VERSION = 4
+# penetration goes into the surface first touched; 5: a reused scene starts
+# each solve cold, 16 grasp attempts per episode).
+CACHE_VERSION = 5
 # Subjects per prop in ``synthesize_for_prop``: two (a woman and a man of
 # ``make_subjects``, both at the median hand size) x the four GRAB intents,
 # eight attempts, of which about 60% transfer as usable grasps for a medium

@@ -179,8 +179,11 @@ _GRAVITY = np.asarray(physics_defaults.DEFAULT.gravity)
 # Starting wrist orientations tried per grasp before the next grasp type.
 _ORIENTATION_TRIES = 16
 # Grasp attempts per episode, each ending in a full stand check (balancing
-# + 1 s simulation, ~0.3 s), before the generator gives up.
-_STAND_CHECKS = 12
+# + 1 s simulation, ~0.3 s), before the generator gives up. Chosen on this
+# project's 2-core machine: of 26 jobs that 12 attempts left without a grasp,
+# 16 attempts found one for 16 and 20 for 19; 16 keeps a regeneration of the
+# embedded set within its 25 min.
+_STAND_CHECKS = 16
 # Steps (m) and their cap for moving a precision-grasped object out of the palm.
 _PALM_CLEARANCE_STEP = 0.002
 _PALM_CLEARANCE_STEPS = 30  # contact distance of a correct contact (m), half the solimp width
