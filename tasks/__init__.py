@@ -22,10 +22,14 @@ from grab_suite.tasks.config import (
     TaskConfig,
     check_random,
 )
-from grab_suite.tasks.grasp_stability import GraspStability, untransferred_joint_forces
+from grab_suite.tasks.grasp_stability import (
+    GraspStability,
+    HandsBySubject,
+    untransferred_joint_forces,
+)
 
 from grab_suite.data import Episode
-from grab_suite.entities import CapsuleHand, GraspArena, HandSkeleton, MocapWrist, Prop
+from grab_suite.entities import GraspArena, HandSkeleton, MocapWrist, Prop
 from grab_suite.observables.contacts import hand_object_normal_force, solve_constraint_forces
 from grab_suite.synthesis import (
     DEFAULT_GRIP_FRACTION,
@@ -44,6 +48,7 @@ __all__ = [
     "REWARDS",
     "GraspLoss",
     "GraspStability",
+    "HandsBySubject",
     "StandInGrasp",
     "TaskConfig",
     "check_random",
@@ -125,7 +130,7 @@ def make_task(
                 f"episode {episode.id!r}: subject {episode.subject!r} has two different "
                 f"skeletons in this episode set"
             )
-    hands = {s: CapsuleHand(k, params=physics_params) for s, k in skeletons.items()}
+    hands = HandsBySubject(skeletons, params=physics_params)
     arena = GraspArena(params=physics_params)
     # The wrist target is welded to the first episode's hand; the task re-welds
     # it whenever an episode brings another subject's hand.

@@ -42,7 +42,7 @@ dm_control reports it instead of raising ``PhysicsError``.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 
 import mujoco
 import numpy as np
@@ -60,7 +60,7 @@ from grab_suite.tasks.config import (
 
 from grab_suite import physics_defaults
 from grab_suite.data import Episode, episode_trajectory
-from grab_suite.entities import CapsuleHand, GraspArena, MocapWrist, Prop
+from grab_suite.entities import CapsuleHand, GraspArena, HandSkeleton, MocapWrist, Prop
 from grab_suite.geometry import quat_to_mat
 from grab_suite.observables import presets as obs_presets
 from grab_suite.observables.contacts import (
@@ -78,6 +78,7 @@ __all__ = [
     "REWARDS",
     "GraspLoss",
     "GraspStability",
+    "HandsBySubject",
     "TaskConfig",
     "hand_object_normal_force",
     "solve_constraint_forces",
@@ -141,6 +142,48 @@ class _EpisodePlan:
     duration: float
 
 
+class HandsBySubject(Mapping[str, CapsuleHand]):
+    """One capsule hand per subject, built the first time it is asked for.
+
+    A named task's domain holds up to dozens of subjects, and an environment
+    usually meets a few of them in an episode or a short evaluation; building
+    every hand up front made most of the cost of ``suite.load``. Each hand is
+    built once and then kept, so an episode gets the same entity every time.
+    """
+
+    def __init__(
+        self,
+        skeletons: Mapping[str, HandSkeleton],
+        params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
+    ) -> None:
+        self._skeletons = dict(skeletons)
+        self._params = params
+        self._built: dict[str, CapsuleHand] = {}
+
+    def __getitem__(self, subject: str) -> CapsuleHand:
+        hand = self._built.get(subject)
+        if hand is None:
+            if subject not in self._skeletons:
+                raise KeyError(subject)
+            hand = CapsuleHand(self._skeletons[subject], params=self._params)
+            self._built[subject] = hand
+        return hand
+
+    def __contains__(self, subject: object) -> bool:
+        return subject in self._skeletons
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._skeletons)
+
+    def __len__(self) -> int:
+        return len(self._skeletons)
+
+    @property
+    def built(self) -> tuple[str, ...]:
+        """The subjects whose hands exist so far."""
+        return tuple(self._built)
+
+
 class GraspStability(composer.Task):
     """Keep a grasped object in the hand for as long as possible."""
 
@@ -159,7 +202,9 @@ class GraspStability(composer.Task):
 
         Args:
           arena: The world; its physics options are kept.
-          hands: A capsule hand per subject (``Episode.subject``).
+          hands: A capsule hand per subject (``Episode.subject``): a mapping,
+            read only for the subjects whose episodes are drawn (a
+            ``HandsBySubject`` builds each hand then).
           props: A prop per object (``Episode.object_name``).
           episodes: The episodes to draw from (at least one).
           config: The task's options (``TaskConfig``; its defaults if None).
@@ -187,7 +232,7 @@ class GraspStability(composer.Task):
                     f"episode {episode.id!r}: no prop for object {episode.object_name!r}"
                 )
         self._arena = arena
-        self._hands = dict(hands)
+        self._hands = hands if isinstance(hands, HandsBySubject) else dict(hands)
         self._props = dict(props)
         self._episodes = episodes
         self._reward = config.reward
@@ -231,6 +276,7 @@ class GraspStability(composer.Task):
         self._slip_horizon = config.slip_horizon
         self._slip_detector = config.slip_detector
         self._predictor: SlipPredictor | None = None
+        self._slip_cache: tuple[tuple | None, np.ndarray] = (None, np.ones(0))
 
         self._initial_rel_pos = np.zeros(3)
         self._initial_rel_mat = np.eye(3)
@@ -263,16 +309,23 @@ class GraspStability(composer.Task):
         for obs in self._task_observables.values():
             obs.enabled = False
             obs.update_interval = n_sub  # once per control step, at its end
-        options = obs_presets.make_options(self._observation_settings, n_sub)
-        for hand in self._hands.values():
-            # Observation keys are "<hand model name>/<observable>"; an
-            # unattached hand's own keys carry no prefix yet.
-            prefix = hand.mjcf_model.model
-            for name, obs in hand.observables.as_dict(fully_qualified=False).items():
-                _configure(obs, options.get(f"{prefix}/{name}", {"enabled": False}))
+        self._observation_options = obs_presets.make_options(self._observation_settings, n_sub)
+        self._configured_hands: set[int] = set()
+        self._configure_hand(self._hand)
         for name, obs in self._task_observables.items():
-            if name in options:
-                _configure(obs, options[name])
+            if name in self._observation_options:
+                _configure(obs, self._observation_options[name])
+
+    def _configure_hand(self, hand: CapsuleHand) -> None:
+        """Sets a hand's observables as the preset says, once, before it is attached."""
+        if id(hand) in self._configured_hands:
+            return
+        # Observation keys are "<hand model name>/<observable>"; an
+        # unattached hand's own keys carry no prefix yet.
+        prefix = hand.mjcf_model.model
+        for name, obs in hand.observables.as_dict(fully_qualified=False).items():
+            _configure(obs, self._observation_options.get(f"{prefix}/{name}", {"enabled": False}))
+        self._configured_hands.add(id(hand))
 
     # -- Properties ---------------------------------------------------------
 
@@ -375,13 +428,30 @@ class GraspStability(composer.Task):
     def _slip_prediction(self, physics: mjcf.Physics) -> np.ndarray:
         if self._predictor is None:
             return np.ones(len(self._contacts))
-        positions, quaternions = self._wrist.future(self._slip_horizon)
-        return self._predictor.predict(
-            physics.data.ptr,
-            np.array(physics.data.ctrl),
-            positions[:, None, :],
-            quaternions[:, None, :],
+        # The prediction rolls the model forward H steps (tens of ms); it is a
+        # function of the physics state and the wrist's remaining trajectory,
+        # so it is made once per state (the observation of a reset is read
+        # more than once) and a copy is handed out.
+        data = physics.data
+        key = (
+            float(data.time),
+            data.qpos.tobytes(),
+            data.qvel.tobytes(),
+            data.act.tobytes(),
+            data.ctrl.tobytes(),
+            data.mocap_pos.tobytes(),
+            data.mocap_quat.tobytes(),
         )
+        if self._slip_cache[0] != key:
+            positions, quaternions = self._wrist.future(self._slip_horizon)
+            prediction = self._predictor.predict(
+                data.ptr,
+                np.array(data.ctrl),
+                positions[:, None, :],
+                quaternions[:, None, :],
+            )
+            self._slip_cache = (key, prediction)
+        return self._slip_cache[1].copy()
 
     def _normal_force(self, physics: mjcf.Physics) -> float:
         # Solved once per physics state (keyed on time), then cached.
@@ -441,6 +511,7 @@ class GraspStability(composer.Task):
         if hand is not self._hand or prop is not self._prop:
             self._model_changed = True
         if hand is not self._hand:
+            self._configure_hand(hand)
             self._hand.detach()
             self._arena.add_free_entity(hand)
             self._wrist.weld_to(hand.root_body)
@@ -503,6 +574,7 @@ class GraspStability(composer.Task):
         self._lost = False
         self._diverged = False
         self._force_cache = (float("nan"), 0.0)  # the model may be the last episode's
+        self._slip_cache: tuple[tuple | None, np.ndarray] = (None, np.ones(0))
         self._warnings_at_reset = self._divergence_warnings(physics)
         self._force_sum = 0.0
         self._steps = 0

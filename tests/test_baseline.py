@@ -22,7 +22,7 @@ _CONTROL_STEP = TaskConfig().control_timestep
 
 # Two cube_medium episodes of the embedded set whose transfers are feasible
 # at 1.2 (stored) and 1.6.
-_IDS = ("syn_s10_cube_medium_offhand", "syn_s11_cube_medium_pass")
+_IDS = ("syn_s12_cube_medium_pass", "syn_s11_cube_medium_pass")
 
 
 def _episodes(*ids):

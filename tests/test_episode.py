@@ -176,8 +176,8 @@ def test_format_1_files_and_manifests_still_read(tmp_path):
 # format 1 took 21.2 kB per episode file and format 2 10.6 kB, a ratio of
 # 0.50. The shipped set's wrist samples are float32 values now, which format 1
 # stores as float64 with zero low bits that compress well: rewritten from
-# them, format 1 takes 15.25 MB and format 2 11.94 MB (1,090 episodes), a
-# ratio of 0.78. The bound is for that comparison.
+# them, format 1 took 15.25 MB and format 2 11.94 MB (a set of 1,090
+# episodes), a ratio of 0.78. The bound is for that comparison.
 SIZE_RATIO_BOUND = 0.85
 # The wheel's budget for the embedded set, and the episodes it must hold.
 WHEEL_BUDGET_BYTES = 25_000_000

@@ -57,7 +57,7 @@ def test_shipped_set_covers_objects_intents_subjects(shipped):
     failed = manifest["report"]["failed"]
     jobs = N_SUBJECTS * len(OBJECT_NAMES) * len(INTENTS)
     assert len(shipped) + len(failed) == jobs
-    assert len(shipped) >= 1080  # 1,090 shipped: synthesis fails for 5% of the jobs
+    assert len(shipped) >= 1100  # 1,119 shipped: synthesis fails for 3% of the jobs
     assert {e.object_name for e in shipped} == set(OBJECT_NAMES)
     assert {e.intent for e in shipped} == set(INTENTS)
     assert len({e.subject for e in shipped}) == N_SUBJECTS
@@ -83,6 +83,21 @@ def test_every_object_has_usable_episodes_in_both_splits(shipped):
     assert all(
         any(e.id not in test_ids for e in usable if e.object_name == o) for o in OBJECT_NAMES
     )
+
+
+def test_shipped_set_meets_its_yield_targets(shipped):
+    # What the set is built for: transfer accepts >= 80% of the synthesised
+    # episodes and >= 60% of every object's, >= 800 usable with >= 40 per
+    # object, and >= 150 in the held-out test split.
+    key = read_manifest(embedded_episodes_dir())["report"]["transfer"]["key"]
+    usable = [e for e in shipped if e.transferred and is_usable(e, key)]
+    assert len(usable) >= 0.8 * len(shipped) and len(usable) >= 800
+    made = collections.Counter(e.object_name for e in shipped)
+    kept = collections.Counter(e.object_name for e in usable)
+    for name in OBJECT_NAMES:
+        assert kept[name] >= 0.6 * made[name] and kept[name] >= 40, name
+    test_ids = {e.id for e in load_episodes(split="test")}
+    assert sum(e.id in test_ids for e in usable) >= 150
 
 
 def test_subjects_span_the_hand_size_percentiles():

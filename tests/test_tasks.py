@@ -47,6 +47,31 @@ def test_shared_episodes_give_the_default_task_set():
         )
 
 
+def test_hands_are_built_when_their_subjects_are_drawn():
+    # A domain's task holds every subject's episodes; it builds a subject's
+    # capsule hand when an episode of that subject is first drawn, and keeps it.
+    from grab_suite.tasks import HandsBySubject
+
+    env = _load_shared("sphere_medium", "stabilize_constant")
+    hands = env.task._hands
+    assert isinstance(hands, HandsBySubject)
+    subjects = {e.subject for e in env.task.episodes}
+    assert set(hands) == subjects and len(subjects) > 10
+    assert len(hands.built) == 1  # the first episode's, to weld the wrist to
+    keys = set(env.reset().observation)
+    others = [e for e in env.task.episodes if e.subject not in hands.built]
+    env.task.select_episode(others[0].id)
+    timestep = env.reset()
+    assert others[0].subject in hands.built and len(hands.built) <= 3
+    assert set(timestep.observation) == keys
+    hand = hands[others[0].subject]
+    env.task.select_episode(others[0].id)
+    env.reset()
+    assert hands[others[0].subject] is hand and env.task.hand is hand
+    with pytest.raises(KeyError):
+        hands["nobody"]
+
+
 def _run(env, action_fn, max_steps=10_000):
     timestep = env.reset()
     qpos = [np.array(env.physics.data.qpos)]

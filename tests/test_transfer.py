@@ -125,18 +125,21 @@ def test_embedded_set_is_transferred():
             assert e.metadata["transfer"]["reason"]
 
 
-def test_grasp_with_a_finger_closed_past_the_object_is_rescued_by_reclosing():
-    # A shipped episode whose labelled thumb was observed closed past the small
-    # cube (CMC, MCP and IP at their range limits): Alg. 3.1 cannot bring it
-    # back to the cube's near side, and force closure finds no forces.
+def test_pinch_that_adaptation_cannot_balance_is_rescued_by_reclosing():
+    # A shipped pinch of the small pyramid whose thumb and index were injected
+    # 3-4 mm into it: as adapted by Alg. 3.1 no forces in the friction cones
+    # balance it; re-closed along their closing lines onto the surface, the
+    # two fingers hold it.
     (episode,) = [
         e
-        for e in load_episodes(objects=["cube_small"], intents=["use"])
-        if e.id == "syn_s24_cube_small_use"
+        for e in load_episodes(objects=["pyramid_small"], intents=["use"])
+        if e.id == "syn_s12_pyramid_small_use"
     ]
-    limits = GraspScene(episode.skeleton, "cube_small").ranges[:4]
-    assert episode.initial_qpos[0] == pytest.approx(limits[0, 0], abs=0.01)
-    assert episode.initial_qpos[3] == pytest.approx(limits[3, 1], abs=0.01)
+    errors = episode.metadata["injected_errors"]
+    assert {f: kind for f, (kind, _) in errors.items()} == {
+        "thumb": "penetrate",
+        "index": "penetrate",
+    }
     plain = transfer_episode(episode, TransferConfig(reclose=False))
     assert plain.metadata["transfer"]["status"] == "infeasible"
     assert "readings_failed" not in plain.metadata["transfer"]
@@ -144,13 +147,12 @@ def test_grasp_with_a_finger_closed_past_the_object_is_rescued_by_reclosing():
     info = rescued.metadata["transfer"]
     assert info["status"] == "ok" and info["reading"] != "adapted"
     assert info["readings_failed"]["adapted"] == plain.metadata["transfer"]["reason"].split(":")[0]
-    assert info["reclosing"]["thumb"] == "reclosed"
-    # The thumb is back on the near side: well inside its range, touching.
-    assert abs(rescued.corrected_qpos[3] - limits[3, 1]) > 0.2
-    assert "thumb" in info["fingers_in_contact_after"]
+    assert info["reading"] == "reclosed"
+    assert info["reclosing"]["thumb"] == info["reclosing"]["index"] == "reclosed"
+    assert {"thumb", "index"} <= set(info["fingers_in_contact_after"])
     # It stands, measured here: 1 s with the stored forces, drift under the bound.
     gravity, _ = wrist_frame_loads(episode, np.asarray(physics_defaults.DEFAULT.gravity))
-    scene = GraspScene(episode.skeleton, "cube_small", gravity=gravity)
+    scene = GraspScene(episode.skeleton, "pyramid_small", gravity=gravity)
     scene.actuators.ctrl = rescued.initial_joint_forces
     scene.set_state(rescued.corrected_qpos, episode.object_pos, episode.object_quat)
     start = scene.physics.data.xpos[scene.object_body].copy()
