@@ -228,6 +228,15 @@ class GraspScene:
         self.prop.set_pose(self.physics, position=object_pos, quaternion=object_quat)
         self.physics.forward()
 
+    def reset(self, gravity: Sequence[float] | None = None) -> None:
+        """Back to a freshly compiled scene's state (``mj_resetData``), with ``gravity``.
+
+        For reusing one compiled scene of a hand and an object across grasps:
+        what follows answers as it would in a new ``GraspScene``.
+        """
+        mujoco.mj_resetData(self.physics.model.ptr, self.physics.data.ptr)
+        self.physics.model.opt.gravity[:] = np.zeros(3) if gravity is None else gravity
+
     def place(self, pos: np.ndarray, quat: np.ndarray) -> None:
         self.prop.set_pose(self.physics, position=pos, quaternion=quat)
 

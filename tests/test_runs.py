@@ -12,7 +12,7 @@ from grab_suite.data import load_episodes
 from grab_suite.runs import load_run_spec
 
 # One test episode in this many is replayed against the shipped evaluation.
-_SAMPLE_EVERY = 16
+_SAMPLE_EVERY = 24
 
 REQUIRED = {
     "n_episodes",

@@ -16,6 +16,7 @@ from grab_suite.transfer import (
     solve_force_closure,
     transfer_directory,
     transfer_episode,
+    transfer_episodes,
     transfer_key,
     wrist_frame_loads,
 )
@@ -169,3 +170,26 @@ def test_grasp_that_stands_as_adapted_is_transferred_as_before():
     assert "readings_failed" not in again.metadata["transfer"]
     np.testing.assert_array_equal(again.corrected_qpos, plain.corrected_qpos)
     np.testing.assert_array_equal(again.initial_joint_forces, plain.initial_joint_forces)
+
+
+def test_a_reused_scene_transfers_as_a_fresh_one():
+    # transfer_episodes compiles one scene per hand and object and resets it
+    # for each episode of the pair; an episode's transfer must not depend on
+    # what the scene did before. The shipped transfers were made in fresh
+    # scenes, so both orders must also give the shipped files back.
+    from grab_suite.transfer import pipeline
+
+    episodes = sorted(
+        load_episodes(objects=["pyramid_small"], intents=["lift", "pass", "use"]),
+        key=lambda e: e.id,
+    )
+    subject = episodes[0].subject
+    pair = [e for e in episodes if e.subject == subject]
+    assert len(pair) >= 2
+    pipeline._SCENES.clear()
+    together = transfer_episodes(pair, progress=False)
+    assert len(pipeline._SCENES) == 1
+    pipeline._SCENES.clear()
+    alone = transfer_episodes(pair[-1:], progress=False)
+    assert together[-1] == alone[0]
+    assert together == pair

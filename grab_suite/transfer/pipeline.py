@@ -44,8 +44,10 @@ still go into a task.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import hashlib
+import itertools
 import json
 import logging
 import os
@@ -180,8 +182,10 @@ def _static_drift(
     scene.actuators.ctrl = forces
     scene.set_state(qpos, object_pos, object_quat)
     start = scene.physics.data.xpos[scene.object_body].copy()
-    for _ in range(round(seconds / scene.physics.model.opt.timestep)):
-        scene.physics.step()
+    # One call for all the steps (dm_control finishes the step in progress,
+    # runs mj_step for the rest, then updates the position-dependent fields:
+    # the same states as stepping one at a time, without a Python loop).
+    scene.physics.step(round(seconds / scene.physics.model.opt.timestep))
     return float(np.linalg.norm(scene.physics.data.xpos[scene.object_body] - start))
 
 
@@ -237,6 +241,45 @@ def _props_by_name(
     return specs
 
 
+# Compiled scenes kept per process by hand, object and parameters: an
+# episode set holds each subject-object pair's episodes side by side, and
+# compiling a scene was a quarter of a transfer. A scene is reset to a fresh
+# one's state before each episode (``GraspScene.reset``), so a transfer does
+# not depend on what the process transferred before.
+_SCENES: collections.OrderedDict[tuple[bytes, bytes, str, str], GraspScene] = (
+    collections.OrderedDict()
+)
+_SCENES_KEPT = 8
+# Episodes handed to a transfer worker at a time (a pair's four intents).
+_TRANSFER_CHUNK = 4
+
+
+def _scene(
+    episode: Episode,
+    target: str | PropSpec,
+    params: physics_defaults.PhysicsParameters,
+    gravity: np.ndarray,
+) -> GraspScene:
+    """A scene of the episode's hand and object with ``gravity``, as freshly compiled."""
+    skeleton = episode.skeleton
+    key = (
+        np.ascontiguousarray(skeleton.keypoints, dtype=np.float64).tobytes(),
+        np.ascontiguousarray(skeleton.radii, dtype=np.float64).tobytes(),
+        target if isinstance(target, str) else target.digest(),
+        json.dumps(dataclasses.asdict(params), sort_keys=True),
+    )
+    scene = _SCENES.get(key)
+    if scene is None:
+        scene = GraspScene(skeleton, target, params=params, gravity=gravity)
+        _SCENES[key] = scene
+        while len(_SCENES) > _SCENES_KEPT:
+            _SCENES.popitem(last=False)
+    else:
+        _SCENES.move_to_end(key)
+        scene.reset(gravity)
+    return scene
+
+
 def transfer_episode(
     episode: Episode,
     config: TransferConfig = TransferConfig(),
@@ -255,7 +298,7 @@ def transfer_episode(
     """
     apparent_g, alpha = wrist_frame_loads(episode, np.asarray(params.gravity))
     target = _scene_object(episode, prop)
-    scene = GraspScene(episode.skeleton, target, params=params, gravity=apparent_g)
+    scene = _scene(episode, target, params, apparent_g)
     labelled = [f for f, touching in zip(FINGERS, episode.fingers_in_contact) if touching]
     pose = (episode.object_pos, episode.object_quat)
     adaptation = adapt_pose(
@@ -444,12 +487,20 @@ def transfer_episodes(
             _transfer_one(e, config, params, specs.get(e.object_name))
             for e in tqdm(episodes, desc="transfer", unit="ep", disable=not progress)
         ]
+    # Consecutive episodes go to one worker together (a subject-object pair's
+    # episodes sit side by side in a set), so that its compiled scene is reused.
     with ProcessPoolExecutor(workers) as pool:
-        futures = [
-            pool.submit(_transfer_one, e, config, params, specs.get(e.object_name))
-            for e in episodes
-        ]
-        return [f.result() for f in tqdm(futures, desc="transfer", unit="ep", disable=not progress)]
+        results = pool.map(
+            _transfer_one,
+            episodes,
+            itertools.repeat(config),
+            itertools.repeat(params),
+            [specs.get(e.object_name) for e in episodes],
+            chunksize=_TRANSFER_CHUNK,
+        )
+        return list(
+            tqdm(results, total=len(episodes), desc="transfer", unit="ep", disable=not progress)
+        )
 
 
 def transfer_directory(
