@@ -13,11 +13,11 @@ from grab_suite import cli, rendering, suite
 from grab_suite.entities.arena import CAMERA_NAMES
 
 DOMAIN, TASK = "sphere_medium", "stabilize_constant_noslip"
-# An embedded episode whose grasp the baseline holds for its first second
-# while the wrist travels 0.28 m: 1 s in, the grasp is more than a close
-# view's height (0.24 m) away from where it started. It starts with slip
-# predicted on a segment (for the tint test).
-MOVING_EPISODE = "syn_s17_sphere_medium_pass"
+# An embedded episode whose grasp the baseline holds for 2.03 s while the
+# wrist travels 0.28 m in the first second: 1 s in, the grasp is more than a
+# close view's height (0.24 m) away from where it started. It starts with
+# slip predicted on a segment (for the tint test).
+MOVING_EPISODE = "syn_s1_sphere_medium_pass"
 SIZE = (120, 160)  # (height, width): small renders keep the tests fast
 
 
@@ -83,7 +83,9 @@ def test_close_camera_follows_the_grasp(env):
     action = env.task.baseline_action
     for _ in range(100):  # 1 s
         timestep = env.step(action)
-    assert not timestep.last(), "the baseline should still hold this grasp after 1 s"
+        # (A step after the last would reset to another episode and compile
+        # another physics.)
+        assert not timestep.last(), "the baseline should still hold this grasp after 1 s"
     moved = physics.data.subtree_com[0] - start_com
     assert np.linalg.norm(moved) > 0.2
     # The camera moved with the grasp's centre of mass, keeping its offset.
@@ -134,7 +136,7 @@ def test_render_episode_takes_any_policy_and_checks_its_arguments(env):
 
 def test_predicted_slip_turns_segments_red():
     # With the slip observable on, the frame shows the observed prediction:
-    # this episode starts with slip predicted on one segment (index distal).
+    # this episode starts with slip predicted on a segment (index distal).
     env = suite.load(DOMAIN, "stabilize_constant", task_kwargs={"random": 0})
     kwargs = dict(episode_id=MOVING_EPISODE, max_steps=0, overlay=False, draw_contacts=False)
     tinted = rendering.render_episode(env, draw_slip=True, **kwargs)[0].astype(int)
