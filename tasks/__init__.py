@@ -1,7 +1,8 @@
 """Tasks of grab_suite (importable as ``grab_suite.tasks``).
 
 ``make_task`` wires props and episodes into a :class:`GraspStability` task
-with a fresh arena and one capsule hand per subject; it is the one place the
+with a fresh arena and one capsule hand per subject (``HandsBySubject``: built
+when an episode of that subject is first drawn); it is the one place the
 named suite tasks are built. A prop given without episodes gets synthesised,
 transferred ones (``grab_suite.synthesis.synthesize_for_prop``, cached
 on disk), so a convex mesh alone makes a working task.
