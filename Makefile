@@ -38,10 +38,14 @@ RUN_EPISODES ?= 30
 run: system-deps $(VENV)/.installed
 	$(VENV)/bin/grab-suite experiment --max-episodes $(RUN_EPISODES)
 
+# Test processes (pytest-xdist); each test file runs whole in one of them, so
+# that module fixtures are built once. CI's machine has 2 cores.
+TEST_WORKERS ?= 2
+
 test: system-deps $(VENV)/.installed
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(VENV)/bin/pytest
+	$(VENV)/bin/pytest -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check --fix .

@@ -21,7 +21,9 @@ from typing import Any, BinaryIO
 import numpy as np
 
 __all__ = [
+    "CACHE_ENV_VAR",
     "atomic_path",
+    "cache_dir",
     "write_bytes",
     "write_figure",
     "write_json",
@@ -31,6 +33,24 @@ __all__ = [
 ]
 
 _UMASK_LOCK = threading.Lock()
+
+# Environment variable naming the root of the suite's caches (synthesised
+# episodes of new props, convex decompositions of meshes).
+CACHE_ENV_VAR = "GRAB_SUITE_CACHE"
+
+
+def cache_dir() -> str:
+    """The root of the suite's caches.
+
+    ``$GRAB_SUITE_CACHE`` if set, else ``$XDG_CACHE_HOME/grab_suite``, else
+    ``~/.cache/grab_suite`` (the XDG Base Directory Specification's default
+    cache home).
+    """
+    explicit = os.environ.get(CACHE_ENV_VAR)
+    if explicit:
+        return os.path.abspath(os.path.expanduser(explicit))
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "grab_suite")
 
 
 def _default_mode(path: Path) -> int:

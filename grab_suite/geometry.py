@@ -15,14 +15,21 @@ __all__ = ["min_geom_distance", "quat_to_mat", "rotation_aligning", "wxyz", "xyz
 DISTMAX = 0.5
 
 
-def min_geom_distance(physics: mjcf.Physics, geoms: Iterable[int], target: int) -> float:
-    """Smallest signed distance (m) between any of ``geoms`` and ``target``.
+def min_geom_distance(
+    physics: mjcf.Physics, geoms: Iterable[int], target: int | Iterable[int]
+) -> float:
+    """Smallest signed distance (m) between any of ``geoms`` and ``target`` (one or more geoms).
 
     Uses MuJoCo's own ``mj_geomDistance`` on the current ``physics`` state
     (call ``physics.forward()`` after changing qpos). Negative = penetration.
+    Several targets are the convex pieces of one object: the distance to the
+    object is the smallest to any piece.
     """
     m, d = physics.model.ptr, physics.data.ptr
-    return min(mujoco.mj_geomDistance(m, d, int(g), int(target), DISTMAX, None) for g in geoms)
+    targets = (int(target),) if np.ndim(target) == 0 else tuple(int(t) for t in target)
+    return min(
+        mujoco.mj_geomDistance(m, d, int(g), t, DISTMAX, None) for g in geoms for t in targets
+    )
 
 
 def xyzw(quat_wxyz: np.ndarray) -> np.ndarray:

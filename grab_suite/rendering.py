@@ -249,7 +249,11 @@ class _FrameRenderer:
         self._segment_ids = np.array(segments.element_id)
         self._segment_rgba = np.array(segments.rgba)
         self._colours: dict[int, tuple[np.ndarray, float]] = {}
-        self._object_id = int(physics.bind(task.prop.geom).element_id)
+        self._object_ids = np.array(physics.bind(task.prop.collision_geoms).element_id)
+        # Drawn see-through: the collision geoms and a decomposed mesh's visual one.
+        self._object_drawn = np.array(
+            physics.bind(task.prop.mjcf_model.find_all("geom")).element_id
+        )
         self._hand_ids = np.array(
             physics.bind((task.hand.palm_geom, *task.hand.segment_geoms)).element_id
         )
@@ -265,7 +269,7 @@ class _FrameRenderer:
                 continue
             if geom.objid in self._colours:
                 geom.rgba[:], geom.emission = self._colours[geom.objid]
-            elif geom.objid == self._object_id and self._draw_contacts:
+            elif geom.objid in self._object_drawn and self._draw_contacts:
                 geom.rgba[3] = min(geom.rgba[3], OBJECT_ALPHA)
 
     def _slip_prediction(self, timestep: dm_env.TimeStep) -> np.ndarray:
@@ -297,7 +301,7 @@ class _FrameRenderer:
             scene_callback=self._decorate if self._draw_slip or self._draw_contacts else None,
         )
         if self._overlay:
-            force = hand_object_normal_force(physics, self._hand_ids, self._object_id)
+            force = hand_object_normal_force(physics, self._hand_ids, self._object_ids)
             frame = _draw_text(
                 frame, (self._episode_id, f"t = {time:.2f} s   grip force {force:.1f} N")
             )

@@ -92,7 +92,7 @@ class PropSpec:
         """A fresh, unattached prop from the spec; ``params``' contact values if given."""
         prop = _PropCopy(self)
         if params is not None:
-            physics_defaults.apply_contact([prop.geom], params)
+            physics_defaults.apply_contact(prop.collision_geoms, params)
         return prop
 
 
@@ -184,7 +184,11 @@ class GraspScene:
         self.physics.model.opt.gravity[:] = np.zeros(3) if gravity is None else gravity
         self.joints = self.physics.bind(self.hand.joints)
         self.actuators = self.physics.bind(self.hand.actuators)
-        self.object_geom = int(self.physics.bind(self.prop.geom).element_id)
+        # The object's collision geoms: one, or a decomposed mesh's pieces.
+        self.object_geoms = tuple(
+            int(i) for i in self.physics.bind(self.prop.collision_geoms).element_id
+        )
+        self.object_geom = self.object_geoms[0]
         self.object_body = int(self.physics.bind(self.prop.body).element_id)
         self.finger_geoms = {
             f: [int(self.physics.bind(g).element_id) for g in self.hand.finger_geoms(f)]
@@ -244,10 +248,10 @@ class GraspScene:
         """Smallest signed distance of ``geoms`` to the object with fingers at ``qpos``."""
         self.joints.qpos = qpos
         self.physics.forward()
-        return min_geom_distance(self.physics, geoms, self.object_geom)
+        return min_geom_distance(self.physics, geoms, self.object_geoms)
 
     def kinematic_distance(self, qpos: np.ndarray, geoms: Sequence[int]) -> float:
         """As ``distance``, with kinematics only (faster; no collision or dynamics)."""
         self.joints.qpos = qpos
         mujoco.mj_kinematics(self.physics.model.ptr, self.physics.data.ptr)
-        return min_geom_distance(self.physics, geoms, self.object_geom)
+        return min_geom_distance(self.physics, geoms, self.object_geoms)

@@ -266,7 +266,7 @@ class GraspStability(composer.Task):
         # Per contact segment: the strongest contact with the object and the
         # signed segment-object distance (the slip detector's input).
         self._contacts = SegmentContacts(
-            arena.mjcf_model, self._hand.contact_geoms, self._prop.geom
+            arena.mjcf_model, self._hand.contact_geoms, self._prop.body
         )
         physics_defaults.configure(arena.mjcf_model, physics_params)
         self.set_timesteps(
@@ -282,7 +282,7 @@ class GraspStability(composer.Task):
         self._initial_rel_mat = np.eye(3)
         self._lost = False
         self._hand_geom_ids = np.zeros(0, dtype=int)
-        self._object_geom_id = -1
+        self._object_geom_ids = np.zeros(0, dtype=int)
         # Indices in the compiled model, for direct mjData access each step.
         self._actuator_ids = np.zeros(0, dtype=int)
         self._wrist_body_id = -1
@@ -458,7 +458,7 @@ class GraspStability(composer.Task):
         time = float(physics.data.time)
         if self._force_cache[0] != time:
             solve_constraint_forces(physics)
-            force = hand_object_normal_force(physics, self._hand_geom_ids, self._object_geom_id)
+            force = hand_object_normal_force(physics, self._hand_geom_ids, self._object_geom_ids)
             self._force_cache = (time, force)
         return self._force_cache[1]
 
@@ -521,7 +521,7 @@ class GraspStability(composer.Task):
             self._prop.detach()
             self._arena.add_free_entity(prop)
             self._prop = prop
-            self._contacts.retarget(object_geom=prop.geom)
+            self._contacts.retarget(object_body=prop.body)
         self._episode = episode
 
     @property
@@ -537,7 +537,7 @@ class GraspStability(composer.Task):
         self._hand_geom_ids = np.array(
             [physics.bind(g).element_id for g in (self._hand.palm_geom, *self._hand.segment_geoms)]
         )
-        self._object_geom_id = int(physics.bind(self._prop.geom).element_id)
+        self._object_geom_ids = np.array(physics.bind(self._prop.collision_geoms).element_id)
         self._actuator_ids = np.array(physics.bind(self._hand.actuators).element_id)
         self._wrist_body_id = int(physics.bind(self._hand.root_body).element_id)
         self._object_body_id = int(physics.bind(self._prop.body).element_id)

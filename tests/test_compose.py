@@ -121,11 +121,11 @@ def test_prop_without_a_usable_grasp_is_a_clear_error():
         )
 
 
-def test_non_convex_mesh_is_refused(tmp_path):
+def test_non_convex_mesh_is_refused_when_decomposition_is_off(tmp_path):
     path = tmp_path / "bowl.stl"
     trimesh.creation.annulus(r_min=0.02, r_max=0.04, height=0.03).export(path)
     with pytest.raises(ValueError, match="not convex"):
-        MeshProp.from_file(path)
+        MeshProp.from_file(path, decomposition=None)
 
 
 def test_grab_objects_fall_in_the_size_class_of_their_name():

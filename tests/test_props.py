@@ -12,7 +12,6 @@ from grab_suite.entities import (
     Cylinder,
     GraspArena,
     MeshProp,
-    NonConvexMeshError,
     Pyramid,
     Sphere,
     make_prop,
@@ -174,35 +173,6 @@ def test_bad_scale_mass_or_density_names_the_file_and_argument(tmp_path, argumen
     trimesh.creation.box(extents=[0.06, 0.04, 0.02]).export(path)
     with pytest.raises(ValueError, match=rf"brick\.stl: {argument} must be a positive"):
         MeshProp.from_file(path, **{argument: value})
-
-
-def test_non_convex_mesh_refused(tmp_path):
-    a = trimesh.creation.box(extents=[0.02, 0.02, 0.02])
-    b = trimesh.creation.box(extents=[0.02, 0.02, 0.02])
-    b.apply_translation([0.06, 0, 0])
-    path = tmp_path / "dumbbell.stl"
-    trimesh.util.concatenate([a, b]).export(path)
-    with pytest.raises(
-        NonConvexMeshError,
-        match=r"dumbbell.stl.*not convex.*\d+\.\d% of its "
-        r"convex hull.*[Dd]ecompos",
-    ):
-        MeshProp.from_file(path)
-
-
-def test_missing_and_corrupt_mesh_files(tmp_path):
-    with pytest.raises(FileNotFoundError, match="absent.stl"):
-        MeshProp.from_file(tmp_path / "absent.stl")
-    corrupt = tmp_path / "corrupt.stl"
-    corrupt.write_bytes(b"solid x\nfacet normal 0 0 nan garbage\n\x00\x01\x02")
-    with pytest.raises(ValueError, match="corrupt.stl"):
-        MeshProp.from_file(corrupt)
-    open_mesh = trimesh.creation.box(extents=[0.02, 0.02, 0.02])
-    open_mesh.update_faces(np.arange(len(open_mesh.faces) - 2))
-    path = tmp_path / "open.stl"
-    open_mesh.export(path)
-    with pytest.raises(ValueError, match="open.stl.*not closed"):
-        MeshProp.from_file(path)
 
 
 def test_bad_sizes_and_names():

@@ -1,4 +1,4 @@
-"""The convex GRAB objects (thesis Sec. 3.5) and user meshes as composer props.
+"""The convex GRAB objects (thesis Sec. 3.5) and any user mesh as composer props.
 
 Sizes follow the GRAB/ContactDB objects: an edge or diameter of 0.04 / 0.08 /
 0.12 m for small / medium / large, except the large pyramid (0.10 m). Each
@@ -22,14 +22,25 @@ from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 
 from grab_suite import physics_defaults
+from grab_suite.entities.meshes import (
+    CONVEXITY_TOLERANCE,
+    Decomposition,
+    NonConvexMeshError,
+    convexity,
+    decompose,
+    repaired,
+)
 
 __all__ = [
+    "COLLISION_GROUP",
     "MESH_EXTENT_RANGE_M",
     "PLA_DENSITY",
     "PROP_SIZES",
     "PROP_TYPES",
+    "VISUAL_GROUP",
     "Cube",
     "Cylinder",
+    "Decomposition",
     "MeshProp",
     "NonConvexMeshError",
     "Prop",
@@ -55,8 +66,12 @@ PROP_SIZES: Mapping[str, Mapping[str, float]] = {
 _BODY = "object"
 _GEOM = "geom"
 _RGBA = (0.55, 0.6, 0.7, 1.0)
-# Relative tolerance on volume(mesh) / volume(hull) for a mesh to count as convex.
-_CONVEXITY_TOLERANCE = 1e-6
+# Geom groups of a decomposed mesh, as obj2mjcf and dm_control's assets set
+# them: the original mesh is drawn (group 2, visible by default) and does not
+# collide; its convex pieces collide and are hidden (group 3).
+VISUAL_GROUP = 2
+COLLISION_GROUP = 3
+_VISUAL_BODY = "visual"
 
 # Largest bounding-box extent (m) a mesh file may have in ``MeshProp.from_file``
 # unless ``check_size=False``: a check on the file's units, which mesh files do
@@ -71,10 +86,6 @@ MESH_EXTENT_RANGE_M = (0.005, 1.0)
 # Length units a mesh file may be in, with the ``scale`` that turns them into
 # metres, in the order ``from_file``'s size error suggests them.
 _FILE_UNITS = (("millimetres", 0.001), ("centimetres", 0.01), ("inches", 0.0254), ("metres", 1.0))
-
-
-class NonConvexMeshError(ValueError):
-    """A mesh that MuJoCo would replace by its convex hull, refused instead."""
 
 
 def _resolve_size(shape: str, size: str | float) -> float:
@@ -116,11 +127,12 @@ class Prop(composer.Entity):
         return self._body
 
     def _finish(self, params: physics_defaults.PhysicsParameters) -> None:
-        self._geom.contype = physics_defaults.OBJECT_COLLISION_BIT
-        self._geom.conaffinity = (
-            physics_defaults.OBJECT_COLLISION_BIT | physics_defaults.HAND_COLLISION_BIT
-        )
-        physics_defaults.apply_contact([self._geom], params)
+        for geom in self.collision_geoms:
+            geom.contype = physics_defaults.OBJECT_COLLISION_BIT
+            geom.conaffinity = (
+                physics_defaults.OBJECT_COLLISION_BIT | physics_defaults.HAND_COLLISION_BIT
+            )
+        physics_defaults.apply_contact(self.collision_geoms, params)
 
     def _build_observables(self) -> PropObservables:
         return PropObservables(self)
@@ -136,8 +148,18 @@ class Prop(composer.Entity):
 
     @property
     def geom(self) -> mjcf.Element:
-        """The collision geom."""
+        """The (first, largest) collision geom."""
         return self._geom
+
+    @property
+    def collision_geoms(self) -> tuple[mjcf.Element, ...]:
+        """Every geom the hand collides with: the body's own geoms, in order.
+
+        One for a primitive or a convex mesh; a decomposed mesh's convex
+        pieces, largest first. The object's sensors measure against them all
+        (the whole ``body``); a visual-only geom sits in a child body.
+        """
+        return tuple(self._body.get_children("geom"))
 
     @property
     def shape(self) -> str:
@@ -229,10 +251,16 @@ class Cylinder(_Primitive):
 
 
 class MeshProp(Prop):
-    """A convex mesh prop with trimesh-computed mass properties.
+    """A mesh prop, convex or not, with trimesh-computed mass properties.
 
     The mesh is translated so that its centre of mass is the body origin; its
-    orientation is kept. Use :meth:`from_file` to load a mesh file.
+    orientation is kept. A convex mesh (within ``convexity_tolerance``) is one
+    collision geom. A non-convex one is decomposed by CoACD into convex
+    pieces (``decomposition``), each a collision geom on the body, hidden
+    (group ``COLLISION_GROUP``); the original mesh is drawn by a geom that
+    does not collide (group ``VISUAL_GROUP``), in a child body so that the
+    body's sensors see the pieces only. Mass and inertia are always those of
+    the original mesh. Use :meth:`from_file` to load a mesh file.
     """
 
     def _build(
@@ -244,35 +272,54 @@ class MeshProp(Prop):
         name: str = "mesh_prop",
         source: str = "<mesh>",
         shape: str = "mesh",
+        decomposition: Decomposition | None = Decomposition(),
+        convexity_tolerance: float = CONVEXITY_TOLERANCE,
         params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
     ) -> None:
         """Builds the prop.
 
         Args:
-          mesh: A closed, convex triangle mesh, in metres.
+          mesh: A triangle mesh, in metres. One that is not closed is
+            repaired, or replaced by its convex hull with a warning.
           mass: Total mass in kg; if None, ``density * volume``.
           density: Density in kg/m^3, used when ``mass`` is None.
           name: MJCF model name.
           source: Where the mesh came from, for error messages.
           shape: A label for the shape (e.g. ``"pyramid"``).
-          params: Contact parameters for the geom.
+          decomposition: CoACD settings for a non-convex mesh; None refuses
+            one (``NonConvexMeshError``).
+          convexity_tolerance: The mesh counts as convex when its volume is
+            at least ``1 - convexity_tolerance`` of its hull's.
+          params: Contact parameters for the collision geoms.
         """
         _check_mass(mass, density)
-        mesh = _validated_convex(mesh, source)
-        mesh = mesh.copy()
+        if not (np.isfinite(convexity_tolerance) and 0.0 <= convexity_tolerance < 1.0):
+            raise ValueError(f"convexity_tolerance must be in [0, 1), got {convexity_tolerance!r}")
+        mesh, self._repair = repaired(mesh, source)
         mesh.apply_translation(-mesh.center_mass)
         volume = float(mesh.volume)
         total_mass = float(mass) if mass is not None else density * volume
         # trimesh's moment_inertia is for unit density; scale to the mass.
         inertia = np.asarray(mesh.moment_inertia) * (total_mass / (mesh.density * volume))
+        self._convexity = convexity(mesh)
+        if self._convexity >= 1.0 - convexity_tolerance:
+            pieces = [mesh]
+        elif decomposition is None:
+            raise NonConvexMeshError(
+                f"{source}: mesh is not convex: its volume is {100 * self._convexity:.1f}% of "
+                f"its convex hull's ({volume:.3e} vs {mesh.convex_hull.volume:.3e} m^3). MuJoCo "
+                f"collides with the convex hull, so contacts would be wrong (thesis Sec. 3.5). "
+                f"Pass decomposition=Decomposition() to split it into convex pieces (CoACD), "
+                f"or pass its convex hull."
+            )
+        else:
+            pieces = decompose(mesh, decomposition, source=source)
         self._trimesh = mesh
+        self._pieces = pieces
         self._mass = total_mass
         self._inertia = inertia
         self._shape = shape
         self._make_body(name)
-        self._mjcf_root.asset.add(
-            "mesh", name=name, vertex=mesh.vertices.ravel(), face=mesh.faces.ravel()
-        )
         self._body.add(
             "inertial",
             pos=[0.0, 0.0, 0.0],
@@ -286,7 +333,47 @@ class MeshProp(Prop):
                 inertia[1, 2],
             ],
         )
-        self._geom = self._body.add("geom", name=_GEOM, type="mesh", mesh=name, rgba=_RGBA, mass=0)
+        asset = self._mjcf_root.asset
+        if len(pieces) == 1 and pieces[0] is mesh:
+            asset.add("mesh", name=name, vertex=mesh.vertices.ravel(), face=mesh.faces.ravel())
+            self._geom = self._body.add(
+                "geom", name=_GEOM, type="mesh", mesh=name, rgba=_RGBA, mass=0
+            )
+        else:
+            for i, piece in enumerate(pieces):
+                mesh_name = f"{name}_piece_{i}"
+                asset.add(
+                    "mesh", name=mesh_name, vertex=piece.vertices.ravel(), face=piece.faces.ravel()
+                )
+                geom = self._body.add(
+                    "geom",
+                    name=_GEOM if i == 0 else f"{_GEOM}_{i}",
+                    type="mesh",
+                    mesh=mesh_name,
+                    rgba=_RGBA,
+                    mass=0,
+                    group=COLLISION_GROUP,
+                )
+                if i == 0:
+                    self._geom = geom
+            asset.add(
+                "mesh",
+                name=f"{name}_visual",
+                vertex=mesh.vertices.ravel(),
+                face=mesh.faces.ravel(),
+            )
+            visual = self._body.add("body", name=_VISUAL_BODY)
+            visual.add(
+                "geom",
+                name="visual",
+                type="mesh",
+                mesh=f"{name}_visual",
+                rgba=_RGBA,
+                mass=0,
+                contype=0,
+                conaffinity=0,
+                group=VISUAL_GROUP,
+            )
         self._finish(params)
 
     @classmethod
@@ -307,7 +394,8 @@ class MeshProp(Prop):
           check_size: Refuse a mesh whose largest extent, after ``scale``, is
             outside ``MESH_EXTENT_RANGE_M`` (5 mm to 1 m): most likely a file
             in other units than ``scale`` assumes.
-          **kwargs: Passed to the constructor (mass, density, name, params).
+          **kwargs: Passed to the constructor (mass, density, name,
+            decomposition, convexity_tolerance, params).
 
         Raises:
           FileNotFoundError: ``path`` does not exist.
@@ -315,7 +403,7 @@ class MeshProp(Prop):
             ``mass`` or ``density`` is not a positive, finite number; or the
             mesh's size is implausible for a hand-held object (the message
             gives the ``scale`` that would fix it).
-          NonConvexMeshError: the mesh is not convex.
+          NonConvexMeshError: the mesh is not convex and ``decomposition=None``.
         """
         path = os.fspath(path)
         _check_positive(path, "scale", scale, "(e.g. 0.001 for a file in millimetres)")
@@ -330,7 +418,7 @@ class MeshProp(Prop):
         except Exception as e:  # trimesh raises many types for bad files.
             raise ValueError(f"{path}: cannot read mesh: {type(e).__name__}: {e}") from e
         if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-            raise ValueError(f"{path}: cannot read mesh: no triangles found")
+            raise ValueError(f"{path}: cannot read mesh: no triangles found (an empty mesh?)")
         if check_size:
             _check_extent(path, float(np.max(loaded.extents)), float(scale))
         loaded.apply_scale(float(scale))
@@ -341,6 +429,27 @@ class MeshProp(Prop):
     def trimesh(self) -> trimesh.Trimesh:
         """The mesh, centred on its centre of mass (read-only copy)."""
         return self._trimesh.copy()
+
+    @property
+    def pieces(self) -> list[trimesh.Trimesh]:
+        """The convex collision pieces (one: the mesh itself, if it is convex)."""
+        return [p.copy() for p in self._pieces]
+
+    @property
+    def convexity(self) -> float:
+        """The mesh's volume over its convex hull's."""
+        return self._convexity
+
+    @property
+    def repair(self) -> str | None:
+        """What was done to close the mesh, or None if it was closed."""
+        return self._repair
+
+    @property
+    def visual_geom(self) -> mjcf.Element | None:
+        """The drawn, non-colliding original mesh of a decomposed prop; None if convex."""
+        body = self._body.find("body", _VISUAL_BODY)
+        return None if body is None else body.get_children("geom")[0]
 
     @property
     def mass(self) -> float:
@@ -391,33 +500,6 @@ def _check_extent(source: str, raw_extent: float, scale: float) -> None:
 def _model_name(path: str) -> str:
     stem = os.path.splitext(os.path.basename(path))[0]
     return "".join(c if c.isalnum() or c == "_" else "_" for c in stem) or "mesh_prop"
-
-
-def _validated_convex(mesh: trimesh.Trimesh, source: str) -> trimesh.Trimesh:
-    if not isinstance(mesh, trimesh.Trimesh):
-        raise TypeError(f"{source}: expected a trimesh.Trimesh, got {type(mesh).__name__}")
-    if not np.all(np.isfinite(mesh.vertices)):
-        raise ValueError(f"{source}: mesh has non-finite vertices")
-    if not mesh.is_watertight:
-        raise ValueError(
-            f"{source}: mesh is not closed (watertight), so its volume and inertia are "
-            f"undefined; repair it (e.g. trimesh.repair.fill_holes) first"
-        )
-    if mesh.volume <= 0:
-        raise ValueError(
-            f"{source}: mesh has non-positive volume {mesh.volume!r} (inverted faces?)"
-        )
-    hull_volume = mesh.convex_hull.volume
-    ratio = mesh.volume / hull_volume
-    if ratio < 1.0 - _CONVEXITY_TOLERANCE:
-        raise NonConvexMeshError(
-            f"{source}: mesh is not convex: its volume is {100 * ratio:.1f}% of its convex "
-            f"hull's ({mesh.volume:.3e} vs {hull_volume:.3e} m^3). MuJoCo collides with the "
-            f"convex hull, so contacts would be wrong (thesis Sec. 3.5). Decompose it into "
-            f"convex parts (a convex-decomposition option, e.g. CoACD/V-HACD, is planned "
-            f"for MeshProp) or pass its convex hull explicitly."
-        )
-    return mesh
 
 
 def pyramid_mesh(edge: float, height: float | None = None) -> trimesh.Trimesh:

@@ -4,7 +4,10 @@ For each contact segment of the hand, MuJoCo's ``contact`` sensor reports the
 segment's strongest contact with the object (found, force in the contact
 frame with the normal first, position in the world), and its ``distance``
 sensor the signed segment-object distance that the slip detector reads. The
-sensors follow the hand and object they are retargeted to.
+sensors follow the hand and object they are retargeted to. They measure
+against the object's body, so against every collision geom it holds: the
+convex pieces of a decomposed mesh count as one object (a finger on a mug's
+handle reads as a finger on its wall does).
 """
 
 from __future__ import annotations
@@ -30,13 +33,13 @@ _CONTACT_VALUES = 7
 
 
 class SegmentContacts:
-    """One contact and one distance sensor per hand segment, against one object geom."""
+    """One contact and one distance sensor per hand segment, against one object body."""
 
     def __init__(
         self,
         mjcf_model: mjcf.RootElement,
         segment_geoms: Sequence[mjcf.Element],
-        object_geom: mjcf.Element,
+        object_body: mjcf.Element,
         *,
         distance_cutoff: float = DISTANCE_CUTOFF,
     ) -> None:
@@ -47,7 +50,7 @@ class SegmentContacts:
                 "contact",
                 name=f"contact_{i}",
                 geom1=geom,
-                geom2=object_geom,
+                body2=object_body,
                 num=1,
                 data="found force pos",
                 reduce="maxforce",
@@ -59,7 +62,7 @@ class SegmentContacts:
                 "distance",
                 name=f"distance_{i}",
                 geom1=geom,
-                geom2=object_geom,
+                body2=object_body,
                 cutoff=distance_cutoff,
             )
             for i, geom in enumerate(segment_geoms)
@@ -80,7 +83,7 @@ class SegmentContacts:
     def retarget(
         self,
         segment_geoms: Sequence[mjcf.Element] | None = None,
-        object_geom: mjcf.Element | None = None,
+        object_body: mjcf.Element | None = None,
     ) -> None:
         """Points the sensors at another hand's segments and/or another object."""
         if segment_geoms is not None:
@@ -91,9 +94,9 @@ class SegmentContacts:
             self._segment_geoms = list(segment_geoms)
             for geom, c, d in zip(segment_geoms, self._contact_sensors, self._distance_sensors):
                 c.geom1 = d.geom1 = geom
-        if object_geom is not None:
+        if object_body is not None:
             for sensor in (*self._contact_sensors, *self._distance_sensors):
-                sensor.geom2 = object_geom
+                sensor.body2 = object_body
 
     def distance_sensor_ids(self, physics: mjcf.Physics) -> np.ndarray:
         """Indices of the distance sensors in the compiled model, shape ``[n_segments]``."""
@@ -142,21 +145,21 @@ def solve_constraint_forces(physics: mjcf.Physics) -> None:
 
 
 def hand_object_normal_force(
-    physics: mjcf.Physics, hand_geom_ids: np.ndarray, object_geom_id: int
+    physics: mjcf.Physics, hand_geom_ids: np.ndarray, object_geom_id: int | Sequence[int]
 ) -> float:
     """Total normal force (N) of all hand-object contacts, from ``mj_contactForce``.
 
+    ``object_geom_id`` is the object's geom, or its convex pieces' geoms.
     Reads the constraint forces as they are; call ``solve_constraint_forces``
     first after a dm_control step.
     """
+    objects = np.atleast_1d(np.asarray(object_geom_id))
     total = 0.0
     wrench = np.zeros(6)
     contacts = physics.data.contact
     for i in range(physics.data.ncon):
         g1, g2 = contacts.geom1[i], contacts.geom2[i]
-        if (g1 == object_geom_id and g2 in hand_geom_ids) or (
-            g2 == object_geom_id and g1 in hand_geom_ids
-        ):
+        if (g1 in objects and g2 in hand_geom_ids) or (g2 in objects and g1 in hand_geom_ids):
             mujoco.mj_contactForce(physics.model.ptr, physics.data.ptr, i, wrench)
             total += wrench[0]  # contact frame x is the normal
     return total

@@ -40,7 +40,7 @@ from grab_suite.data.episode import (
     write_episode_dir,
 )
 from grab_suite.entities import HandSkeleton, Prop
-from grab_suite.fileio import write_json
+from grab_suite.fileio import CACHE_ENV_VAR, cache_dir, write_json
 from grab_suite.scene import PropSpec
 from grab_suite.synthesis.generator import (
     Subject,
@@ -71,8 +71,6 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
-# Environment variable naming the cache root of ``synthesize_for_prop``.
-CACHE_ENV_VAR = "GRAB_SUITE_CACHE"
 # Version of the cached result: part of every cache key, raised whenever the
 # generator or this module's use of transfer changes what a prop's episodes
 # are, or the key or the entry's layout changes (2: key from the prop's
@@ -89,20 +87,6 @@ CACHE_VERSION = 5
 DEFAULT_PROP_SUBJECTS = 2
 
 # -- any prop: synthesis + transfer, cached -----------------------------------
-
-
-def cache_dir() -> str:
-    """The root of ``synthesize_for_prop``'s cache.
-
-    ``$GRAB_SUITE_CACHE`` if set, else ``$XDG_CACHE_HOME/grab_suite``, else
-    ``~/.cache/grab_suite`` (the XDG Base Directory Specification's default
-    cache home).
-    """
-    explicit = os.environ.get(CACHE_ENV_VAR)
-    if explicit:
-        return os.path.abspath(os.path.expanduser(explicit))
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "grab_suite")
 
 
 def _skeleton_digest(skeleton: HandSkeleton) -> str:

@@ -296,32 +296,43 @@ def make_subjects(config: SyntheticConfig = SyntheticConfig()) -> list[Subject]:
 
 
 def prop_extents(prop: Prop | PropSpec) -> np.ndarray:
-    """(3,) extents (m) of a prop's collision geom along its body's x, y, z axes.
+    """(3,) extents (m) of a prop's collision geoms along its body's x, y, z axes.
 
-    The axis-aligned bounding box in the body frame, from the compiled model
+    The axis-aligned bounding box in the body frame of all its collision
+    geoms (a decomposed mesh's pieces together), from the compiled model
     (MuJoCo's geom sizes and mesh vertices; box, sphere, ellipsoid, cylinder,
     capsule and mesh geoms).
 
     Raises:
-      ValueError: the geom is of another type.
+      ValueError: a geom is of another type.
     """
     spec = prop if isinstance(prop, PropSpec) else PropSpec.of(prop)
     copy = spec.build()
     physics = mjcf.Physics.from_mjcf_model(copy.mjcf_model)
     mujoco.mj_kinematics(physics.model.ptr, physics.data.ptr)
-    model = physics.model
-    geom = int(physics.bind(copy.geom).element_id)
     body = physics.bind(copy.body)
     body_mat = body.xmat.reshape(3, 3)
-    rot = body_mat.T @ physics.data.geom_xmat[geom].reshape(3, 3)
-    pos = body_mat.T @ (physics.data.geom_xpos[geom] - body.xpos)
+    low, high = np.full(3, np.inf), np.full(3, -np.inf)
+    for element in copy.collision_geoms:
+        geom = int(physics.bind(element).element_id)
+        rot = body_mat.T @ physics.data.geom_xmat[geom].reshape(3, 3)
+        pos = body_mat.T @ (physics.data.geom_xpos[geom] - body.xpos)
+        geom_low, geom_high = _geom_bounds(physics.model, geom, rot, pos, spec.name)
+        low, high = np.minimum(low, geom_low), np.maximum(high, geom_high)
+    return high - low
+
+
+def _geom_bounds(
+    model: mujoco.MjModel, geom: int, rot: np.ndarray, pos: np.ndarray, name: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper corner of a geom's bounding box in its body's frame."""
     size = model.geom_size[geom]
     kind = mujoco.mjtGeom(int(model.geom_type[geom]))
     if kind == mujoco.mjtGeom.mjGEOM_MESH:
         mesh = int(model.geom_dataid[geom])
         start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
         points = pos + model.mesh_vert[start : start + count].astype(np.float64) @ rot.T
-        return np.ptp(points, axis=0)
+        return points.min(axis=0), points.max(axis=0)
     if kind == mujoco.mjtGeom.mjGEOM_BOX:
         half = np.abs(rot) @ size
     elif kind == mujoco.mjtGeom.mjGEOM_SPHERE:
@@ -336,10 +347,10 @@ def prop_extents(prop: Prop | PropSpec) -> np.ndarray:
         half = size[0] * radial + size[1] * axis
     else:
         raise ValueError(
-            f"prop {spec.name!r}: its geom is a {kind.name}; extents are defined for box, "
+            f"prop {name!r}: its geom is a {kind.name}; extents are defined for box, "
             f"sphere, ellipsoid, cylinder, capsule and mesh geoms"
         )
-    return 2.0 * half
+    return pos - half, pos + half
 
 
 def size_class(prop: Prop | PropSpec | Sequence[float] | np.ndarray) -> str:
@@ -564,7 +575,7 @@ def _synthesize_grasp(
             model.place([centre[0], centre[1], mid], quat)
             model.physics.forward()
             if (
-                min_geom_distance(model.physics, model.palm_geoms, model.object_geom)
+                min_geom_distance(model.physics, model.palm_geoms, model.object_geoms)
                 > -_CONTACT_DEPTH
             ):
                 low = mid
@@ -602,7 +613,7 @@ def _synthesize_grasp(
     # (A power grasp's object touches the palm on purpose: it stays.)
     if grasp_type != "power":
         for _ in range(_PALM_CLEARANCE_STEPS):
-            if min_geom_distance(model.physics, model.palm_geoms, model.object_geom) >= 0.0:
+            if min_geom_distance(model.physics, model.palm_geoms, model.object_geoms) >= 0.0:
                 break
             pos = pos + _PALM_CLEARANCE_STEP * palmar
             model.place(pos, quat)
@@ -811,7 +822,7 @@ def _holds(model: GraspScene, grasp: dict, gravity: np.ndarray) -> bool:
     model.joints.qpos = grasp["qpos"]
     model.place(grasp["object_pos"], grasp["object_quat"])
     model.physics.forward()
-    contacts = object_contacts(model.physics, model.object_geom, model.hand_geoms)
+    contacts = object_contacts(model.physics, model.object_geoms, model.hand_geoms)
     if not contacts:
         return False
     margin = [dataclasses.replace(c, friction=c.friction / DEFAULT_OVERGRIP) for c in contacts]

@@ -100,7 +100,7 @@ def close_fingers(
     joints = physics.bind(hand.joints)
     joints.qpos = 0.0
     centre = physics.bind(hand.palm_geom).pos.copy()  # palm box centre, hand = world frame
-    target = int(physics.bind(prop.geom).element_id)
+    target = [int(i) for i in physics.bind(prop.collision_geoms).element_id]
     # The palm box and the metacarpal capsules rigid with it.
     palm_geoms = np.array(
         [physics.bind(g).element_id for g in (hand.palm_geom, *hand.segment_geoms[::4])]

@@ -179,9 +179,10 @@ def _reach(scene: GraspScene, q: np.ndarray, finger: str, config: AdaptationConf
         scene.physics.forward()
         best = None
         for geom in scene.finger_geoms[finger]:
-            d = mujoco.mj_geomDistance(model, data, geom, scene.object_geom, 0.5, fromto)
-            if best is None or d < best[0]:
-                best = (d, geom, fromto.copy())
+            for piece in scene.object_geoms:
+                d = mujoco.mj_geomDistance(model, data, geom, piece, 0.5, fromto)
+                if best is None or d < best[0]:
+                    best = (d, geom, fromto.copy())
         gap, geom, points = best
         if gap < 0.0:
             return True
@@ -206,9 +207,9 @@ def _deepest_contact(scene: GraspScene, finger: str) -> tuple[np.ndarray, np.nda
     geoms = scene.finger_geoms[finger]
     for i in range(data.ncon):
         c = data.contact[i]
-        if c.geom1 == scene.object_geom and c.geom2 in geoms:
+        if c.geom1 in scene.object_geoms and c.geom2 in geoms:
             into, geom = -c.frame[:3], c.geom2  # normal points geom1 -> geom2
-        elif c.geom2 == scene.object_geom and c.geom1 in geoms:
+        elif c.geom2 in scene.object_geoms and c.geom1 in geoms:
             into, geom = c.frame[:3], c.geom1
         else:
             continue

@@ -132,9 +132,9 @@ def _contact_normal_forces(scene: GraspScene) -> dict[int, float]:
     wrench = np.zeros(6)
     for i in range(data.ncon):
         c = data.contact[i]
-        if c.geom1 == scene.object_geom and c.geom2 in scene.hand_geoms:
+        if c.geom1 in scene.object_geoms and c.geom2 in scene.hand_geoms:
             geom = int(c.geom2)
-        elif c.geom2 == scene.object_geom and c.geom1 in scene.hand_geoms:
+        elif c.geom2 in scene.object_geoms and c.geom1 in scene.hand_geoms:
             geom = int(c.geom1)
         else:
             continue
@@ -183,7 +183,7 @@ def balance_grasp(
         # MuJoCo's forces match them there: a self-consistent candidate.
         scene.set_state(q, object_pos, object_quat)
         centre = scene.physics.data.xipos[scene.object_body].copy()
-        contacts = object_contacts(scene.physics, scene.object_geom, scene.hand_geoms)
+        contacts = object_contacts(scene.physics, scene.object_geoms, scene.hand_geoms)
         margin = [
             dataclasses.replace(c, friction=c.friction / config.friction_margin) for c in contacts
         ]
@@ -279,10 +279,10 @@ def _balance_contact(
     points, normals = [], []
     for i in range(data.ncon):
         c = data.contact[i]
-        if c.geom1 == scene.object_geom and c.geom2 == geom:
+        if c.geom1 in scene.object_geoms and c.geom2 == geom:
             points.append(c.pos.copy())
             normals.append(-c.frame[:3])
-        elif c.geom2 == scene.object_geom and c.geom1 == geom:
+        elif c.geom2 in scene.object_geoms and c.geom1 == geom:
             points.append(c.pos.copy())
             normals.append(c.frame[:3].copy())
     if not points:

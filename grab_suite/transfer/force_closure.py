@@ -123,9 +123,9 @@ class ForceClosureResult:
 
 
 def object_contacts(
-    physics: Physics, object_geom: int, hand_geoms: Sequence[int]
+    physics: Physics, object_geom: int | Sequence[int], hand_geoms: Sequence[int]
 ) -> list[ContactFrame]:
-    """The current contacts between ``object_geom`` and any of ``hand_geoms``.
+    """The current contacts between the object and any of ``hand_geoms``.
 
     Reads ``data.contact`` as it stands, so the caller must have run
     ``physics.forward()`` (or stepped) after setting the pose. Contacts that
@@ -135,7 +135,7 @@ def object_contacts(
 
     Args:
       physics: A dm_control ``Physics`` (``mjcf.Physics`` included).
-      object_geom: Geom id of the object.
+      object_geom: Geom id of the object, or the ids of its convex pieces.
       hand_geoms: Geom ids of the hand; contacts with other geoms are ignored.
 
     Returns:
@@ -143,15 +143,16 @@ def object_contacts(
     """
     data = physics.data.ptr
     hand = {int(g) for g in hand_geoms}
+    target = {int(object_geom)} if np.ndim(object_geom) == 0 else {int(g) for g in object_geom}
     contacts = []
     for i in range(data.ncon):
         con = data.contact[i]
         g1, g2 = int(con.geom1), int(con.geom2)
         if con.exclude != 0:
             continue
-        if g2 == object_geom and g1 in hand:
+        if g2 in target and g1 in hand:
             hand_geom, frame = g1, con.frame.reshape(3, 3).copy()
-        elif g1 == object_geom and g2 in hand:
+        elif g1 in target and g2 in hand:
             # MuJoCo's normal points from the object to the hand: negate it and
             # the first tangent, which keeps det = +1 and the coefficient order.
             hand_geom, frame = g2, con.frame.reshape(3, 3) * np.array([[-1.0], [-1.0], [1.0]])
