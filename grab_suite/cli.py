@@ -232,6 +232,50 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_compose(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from grab_suite.analysis.compose import compose_mesh
+    from grab_suite.data.episode import INTENTS
+    from grab_suite.entities import Decomposition
+
+    report = compose_mesh(
+        args.mesh,
+        scale=args.scale,
+        mass=args.mass,
+        name=args.name,
+        out=args.out,
+        subjects=args.subjects,
+        intents=args.intents or INTENTS,
+        workers=args.workers,
+        decomposition=Decomposition(threshold=args.threshold, max_pieces=args.max_pieces),
+        video=not args.no_video,
+    )
+    extents = " x ".join(f"{100 * x:.1f}" for x in report["extents_m"])
+    print(
+        f"{report['name']}: {extents} cm, {1e3 * report['mass_kg']:.0f} g, "
+        f"{100 * report['convexity']:.1f}% of its convex hull, "
+        f"{report['pieces']} collision piece(s)"
+        + (f"; {report['repair']}" if report["repair"] else "")
+    )
+    table = Table(title=f"constant-force baseline on {report['name']}")
+    for column in ("attempts", "usable", "mean stable duration (s)", "held to the end"):
+        table.add_column(column, justify="right")
+    mean = report["mean_stable_duration_s"]
+    table.add_row(
+        str(report["attempts"]),
+        str(report["usable"]),
+        "-" if mean is None else f"{mean:.3f}",
+        str(report["held_to_end"]),
+    )
+    Console().print(table)
+    if report["video"]:
+        print(f"video: {report['video']}")
+    print(f"report: {os.path.join(args.out, 'compose.json')}")
+    return 0
+
+
 def _cmd_baseline(args: argparse.Namespace) -> int:
     from grab_suite.analysis.baseline import run_baseline, write_baseline_report
 
@@ -462,6 +506,23 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=_positive, default=1, help="processes")
     p.add_argument("--no-transfer", action="store_true", help="skip the transfer pipeline")
     p.set_defaults(fn=_cmd_convert)
+
+    p = sub.add_parser(
+        "compose",
+        help="a task around your own mesh: grasps, constant-force baseline table, video",
+    )
+    p.add_argument("mesh", help="mesh file (STL, OBJ, PLY, ...), convex or not")
+    p.add_argument("--scale", type=float, default=1.0, help="vertex scale to metres (0.001 for mm)")
+    p.add_argument("--mass", type=float, default=None, help="kg (default: PLA density)")
+    p.add_argument("--name", default=None, help="object name (default: the file's stem)")
+    p.add_argument("--out", default="reports/compose", help="output folder")
+    p.add_argument("--subjects", type=_positive, default=2, help="synthetic subjects")
+    p.add_argument("--intents", nargs="+", choices=INTENTS)
+    p.add_argument("--workers", type=_positive, default=1, help="processes")
+    p.add_argument("--threshold", type=float, default=0.05, help="CoACD concavity threshold")
+    p.add_argument("--max-pieces", type=_positive, default=32, help="cap on convex pieces")
+    p.add_argument("--no-video", action="store_true", help="skip the video")
+    p.set_defaults(fn=_cmd_compose)
 
     p = sub.add_parser(
         "transfer",

@@ -192,3 +192,45 @@ def test_an_open_mesh_is_closed_or_replaced_by_its_hull_with_a_warning(tmp_path)
         hull = MeshProp.from_file(path)
     assert "convex hull" in hull.repair and hull.convexity == pytest.approx(1.0)
     assert hull.mass == pytest.approx(PLA_DENSITY * np.pi * 0.02**2 * 0.05, rel=0.02)
+
+
+def test_the_segment_sensors_see_every_piece_as_the_object(dumbbell_path):
+    """A segment over the second bell (another piece) reads as one over the first does."""
+    from grab_suite.observables.contacts import SegmentContacts
+
+    prop = MeshProp.from_file(dumbbell_path, decomposition=FAST)
+    arena = GraspArena(floor=False)
+    arena.add_free_entity(prop)
+    centre = prop.trimesh.bounds.mean(axis=0)
+    segments = []
+    for name, x in (("over_first", -0.03), ("over_second", 0.03)):
+        # A horizontal capsule (radius 5 mm) whose surface is 2 mm above a bell's top.
+        body = arena.mjcf_model.worldbody.add(
+            "body", name=name, pos=centre + [x, 0.0, 0.01 + 0.005 + 0.002]
+        )
+        segments.append(
+            body.add(
+                "geom", name=name, type="capsule", size=[0.005], fromto=[-0.008, 0, 0, 0.008, 0, 0]
+            )
+        )
+    contacts = SegmentContacts(arena.mjcf_model, segments, prop.body)
+    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    physics.forward()
+    ids = contacts.distance_sensor_ids(physics)
+    distances = physics.data.sensordata[physics.model.sensor_adr[ids]]
+    # Both read the same gap: 2 mm to the mesh, less the little CoACD's hulls add.
+    assert distances[0] == pytest.approx(distances[1], abs=1e-5)
+    assert distances[0] == pytest.approx(0.002, abs=6e-4)
+    pieces = {
+        int(physics.data.geom_xpos[int(g)][0] > physics.bind(prop.body).xpos[0])
+        for g in physics.bind(prop.collision_geoms).element_id
+    }
+    assert pieces == {0, 1}  # the bells are different pieces
+    # Pressed 1 mm into each bell, both segments find the same contacts with the object
+    # ("found" counts them: a capsule on a box face makes two).
+    for geom, x in zip(segments, (-0.03, 0.03)):
+        physics.bind(geom.parent).pos = centre + [x, 0.0, 0.01 + 0.005 - 0.001]
+    physics.forward()
+    readings = contacts.readings(physics)
+    assert readings[0, 0] == readings[1, 0] >= 1
+    assert readings[0, 1] == pytest.approx(readings[1, 1], rel=1e-3)  # the normal force

@@ -78,8 +78,10 @@ log = logging.getLogger(__name__)
 # percentiles, with a speed factor, and their grasps stand in MuJoCo; 4: the
 # grasps stand under their trajectory's first-frame load, and an injected
 # penetration goes into the surface first touched; 5: a reused scene starts
-# each solve cold, 16 grasp attempts per episode).
-CACHE_VERSION = 5
+# each solve cold, 16 grasp attempts per episode; 6: a mesh prop's precision
+# grasps close on its antipodal chords, ranked by force-closure margin, and its
+# collision geoms may be several convex pieces).
+CACHE_VERSION = 6
 # Subjects per prop in ``synthesize_for_prop``: two (a woman and a man of
 # ``make_subjects``, both at the median hand size) x the four GRAB intents,
 # eight attempts, of which about 60% transfer as usable grasps for a medium

@@ -72,9 +72,10 @@ from grab_suite.data.trajectory import WristTrajectory
 from grab_suite.entities import FINGERS, PROP_SIZES, PROP_TYPES, HandSkeleton, Prop, make_prop
 from grab_suite.entities.kinematics import forward_kinematics, joint_axes, joint_ranges
 from grab_suite.entities.skeleton import KEYPOINT_NAMES
-from grab_suite.geometry import min_geom_distance, rotation_aligning, wxyz
+from grab_suite.geometry import min_geom_distance, quat_to_mat, rotation_aligning, wxyz
 from grab_suite.scene import GraspScene, PropSpec
 from grab_suite.synthesis.closing import first_contact, solve_for_distance
+from grab_suite.synthesis.frames import GraspFrame, grasp_frames
 from grab_suite.synthesis.motion import (
     add_wobble,
     start_orientation,
@@ -178,6 +179,15 @@ _CONTACT_DEPTH = 0.0005
 _GRAVITY = np.asarray(physics_defaults.DEFAULT.gravity)
 # Starting wrist orientations tried per grasp before the next grasp type.
 _ORIENTATION_TRIES = 16
+# A mesh prop's precision grasps (see ``grab_suite.synthesis.frames``): each
+# attempt closes the hand on this many of the best chords, drawn from this
+# many, and keeps the one with the best force-closure margin. The widest
+# chord offered is the largest synthetic hand's thumb-index span at full
+# opening (about 12 cm: the 95th-percentile male hand; _synthesize_grasp
+# refuses what a given hand cannot open to).
+_FRAMES_PER_ATTEMPT = 4
+_FRAME_POOL = 24
+_MAX_CHORD = 0.12
 # Grasp attempts per episode, each ending in a full stand check (balancing
 # + 1 s simulation, ~0.3 s), before the generator gives up. Chosen on this
 # project's 2-core machine: of 26 jobs that 12 attempts left without a grasp,
@@ -496,6 +506,8 @@ class _Target:
       pyramid: A square pyramid: its base is turned towards the palm.
       spec: The prop's spec, or None for a GRAB object built by name.
       extents: The prop's ``prop_extents``, or None for a GRAB object.
+      frames: For a mesh prop, its antipodal chords (``grasp_frames``), best
+        first: precision grasps close on these instead of on ``axis``.
     """
 
     name: str
@@ -505,6 +517,7 @@ class _Target:
     pyramid: bool
     spec: PropSpec | None = None
     extents: tuple[float, float, float] | None = None
+    frames: tuple[GraspFrame, ...] = ()
 
 
 def _grab_target(model: GraspScene, object_name: str) -> _Target:
@@ -520,7 +533,11 @@ def _grab_target(model: GraspScene, object_name: str) -> _Target:
 
 
 def _prop_target(spec: PropSpec) -> _Target:
-    """Any prop: size class from its extents; GRAB shapes across x, others across the narrowest."""
+    """Any prop: size class from its extents; GRAB shapes across x, others across the narrowest.
+
+    A prop of another shape (a user's mesh) also gets its antipodal chords,
+    on which its precision grasps close; its power grasps keep ``axis``.
+    """
     extents = prop_extents(spec)
     axis_index = 0 if spec.shape in PROP_TYPES else int(np.argmin(extents))
     axis = [0.0, 0.0, 0.0]
@@ -533,15 +550,30 @@ def _prop_target(spec: PropSpec) -> _Target:
         pyramid=spec.shape == "pyramid",
         spec=spec,
         extents=(float(extents[0]), float(extents[1]), float(extents[2])),
+        frames=() if spec.shape in PROP_TYPES else _frames_or_none(spec),
     )
 
 
-def _object_quat(target: _Target, direction: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Object orientation: its grasp axis along the opposition ``direction``, random roll."""
+def _frames_or_none(spec: PropSpec) -> tuple[GraspFrame, ...]:
+    """The prop's chords, or none (power grasps only) if no chord fits a hand."""
+    try:
+        return grasp_frames(spec, _MAX_CHORD)
+    except ValueError:
+        return ()
+
+
+def _object_quat(
+    target: _Target,
+    direction: np.ndarray,
+    rng: np.random.Generator,
+    axis: Sequence[float] | None = None,
+) -> np.ndarray:
+    """Object orientation: its grasp ``axis`` (``target.axis`` if None) along the opposition
+    ``direction``, random roll."""
     roll = Rotation.from_rotvec(
         direction / np.linalg.norm(direction) * rng.uniform(-np.pi / 6, np.pi / 6)
     )
-    rot = roll * rotation_aligning(list(target.axis), direction)
+    rot = roll * rotation_aligning(list(target.axis if axis is None else axis), direction)
     if target.pyramid:
         # The pyramid's base (-z) faces the palm (+z of the object away from it).
         rot = rot * Rotation.from_rotvec([0, 0, rng.uniform(-np.pi / 4, np.pi / 4)])
@@ -555,14 +587,18 @@ def _synthesize_grasp(
     grasp_type: str,
     rng: np.random.Generator,
     offset: tuple[float, float] = (0.0, 0.0),
+    frame: GraspFrame | None = None,
 ) -> dict | None:
     """A grasp of the requested type, or None if the fingers cannot close on the object.
 
     ``offset`` shifts a power grasp's object across the palm (wrist-frame x, y
     in m), towards the thumb when the centred object is out of its reach.
+    ``frame`` is the chord a precision grasp closes on (its midpoint between
+    the thumb and the fingers); None: the chord along ``target.axis`` through
+    the centre of mass.
     """
     fingers = GRASP_TYPES[grasp_type]
-    size = target.width
+    size = target.width if frame is None else frame.width
     q = np.zeros(20)
     if grasp_type == "power":
         # Object against the palm (wrist frame: below it), fingers wrap it.
@@ -603,7 +639,11 @@ def _synthesize_grasp(
             return None
         a, b = ends[wide[-1]], centroids[wide[-1]]
         pos = 0.5 * (a + b)
-        quat = _object_quat(target, b - a, rng)
+        if frame is None:
+            quat = _object_quat(target, b - a, rng)
+        else:
+            quat = _object_quat(target, b - a, rng, frame.axis)
+            pos = pos - quat_to_mat(quat) @ np.asarray(frame.centre)
     model.place(pos, quat)
     model.physics.forward()
     closing_ends: dict[str, tuple[float, float]] = {}
@@ -691,6 +731,7 @@ def _synthesize_grasp(
         "closing_ends": closing_ends,
         "thumb_closed": thumb_closed,
         "grasp_type": grasp_type,
+        "frame": frame,
     }
 
 
@@ -817,6 +858,78 @@ def _wrist(
     return _Wrist(pos, quat, trajectory, gravity, alpha)
 
 
+def _framed_grasp(
+    model: GraspScene,
+    skeleton: HandSkeleton,
+    target: _Target,
+    grasp_type: str,
+    rng: np.random.Generator,
+) -> dict | None:
+    """The best of a few precision grasps closed on the prop's chords, or None.
+
+    ``_FRAMES_PER_ATTEMPT`` chords are drawn from the ``_FRAME_POOL`` best
+    (so that episodes differ as people's grasps do); the hand closes on each,
+    and the closed grasps are ranked by ``closure_margin``.
+    """
+    pool = min(_FRAME_POOL, len(target.frames))
+    picks = rng.choice(pool, size=min(_FRAMES_PER_ATTEMPT, pool), replace=False)
+    best, best_margin = None, np.inf
+    for index in sorted(int(i) for i in picks):
+        grasp = _synthesize_grasp(
+            model, skeleton, target, grasp_type, rng, frame=target.frames[index]
+        )
+        if grasp is None:
+            continue
+        margin = closure_margin(model, grasp)
+        if best is None or margin < best_margin:
+            best, best_margin = grasp, margin
+    if best is not None:
+        best["closure_margin"] = best_margin
+    return best
+
+
+# Directions of the load in ``closure_margin``: the object's weight along each
+# wrist-frame axis, both ways (the hand may be turned any way in a movement).
+_LOAD_DIRECTIONS = np.vstack([np.eye(3), -np.eye(3)])
+
+
+def closure_margin(model: GraspScene, grasp: dict) -> float:
+    """Worst-case grip a grasp needs: total normal force per unit weight, over 6 load directions.
+
+    The force-closure SOCP (thesis Eq. 3.9, with transfer's 20% friction
+    margin) is solved for the object's weight along each wrist axis, both
+    ways; the largest smallest total normal force, over the weight, is the
+    grasp's margin (lower is better: a grasp that holds the object whichever
+    way the hand turns, with little force). ``inf`` if some direction cannot
+    be balanced at all (a two-finger pinch of an object hanging off its axis).
+    """
+    model.joints.qpos = grasp["qpos"]
+    model.place(grasp["object_pos"], grasp["object_quat"])
+    model.physics.forward()
+    contacts = object_contacts(model.physics, model.object_geoms, model.hand_geoms)
+    if not contacts:
+        return np.inf
+    margin = [dataclasses.replace(c, friction=c.friction / DEFAULT_OVERGRIP) for c in contacts]
+    body = model.object_body
+    mass = float(model.physics.model.body_mass[body])
+    centre = model.physics.data.xipos[body].copy()
+    weight = mass * float(np.linalg.norm(_GRAVITY))
+    worst = 0.0
+    for direction in _LOAD_DIRECTIONS:
+        wrench = external_wrench(
+            mass, np.eye(3), weight / mass * direction, np.zeros(3), np.zeros(3)
+        )
+        result = solve_force_closure(margin, centre, wrench)
+        if not result.feasible:
+            return np.inf
+        worst = max(worst, result.total_normal_force / weight)
+    return worst
+
+
+def _finite_or_none(value: float | None) -> float | None:
+    return None if value is None or not np.isfinite(value) else float(value)
+
+
 def _holds(model: GraspScene, grasp: dict, gravity: np.ndarray) -> bool:
     """Whether the grasp's contacts can balance the object's weight (wrist-frame gravity)."""
     model.joints.qpos = grasp["qpos"]
@@ -915,10 +1028,15 @@ def synthesize_episode(
     for attempt in range(_STAND_CHECKS):
         grasp_type = order[attempt % len(order)]
         candidate = None
-        for offset in _POWER_OFFSETS if grasp_type == "power" else ((0.0, 0.0),):
-            candidate = _synthesize_grasp(model, subject.skeleton, target, grasp_type, rng, offset)
-            if candidate is not None:
-                break
+        if target.frames and grasp_type != "power":
+            candidate = _framed_grasp(model, subject.skeleton, target, grasp_type, rng)
+        else:
+            for offset in _POWER_OFFSETS if grasp_type == "power" else ((0.0, 0.0),):
+                candidate = _synthesize_grasp(
+                    model, subject.skeleton, target, grasp_type, rng, offset
+                )
+                if candidate is not None:
+                    break
         if candidate is None:
             continue
         for _ in range(_ORIENTATION_TRIES):
@@ -962,14 +1080,18 @@ def synthesize_episode(
         "max_angular_acceleration_rad_s2": trajectory.max_angular_acceleration,
     }
     if target.spec is not None:
+        frame = grasp["frame"]
         metadata["synthetic_config"] = _config_metadata(config)
         metadata["prop"] = {
             "name": target.name,
             "shape": target.spec.shape,
             "size_class": target.size,
             "extents_m": list(target.extents or ()),
-            "grasp_axis": list(target.axis),
-            "grasp_width_m": target.width,
+            "grasp_axis": list(target.axis if frame is None else frame.axis),
+            "grasp_width_m": target.width if frame is None else frame.width,
+            "grasp_centre_m": [0.0, 0.0, 0.0] if frame is None else list(frame.centre),
+            "grasp_frame": "centre of mass" if frame is None else frame.source,
+            "closure_margin": _finite_or_none(grasp.get("closure_margin")),
             "mjcf_sha256": target.spec.digest(),
         }
     return Episode(
