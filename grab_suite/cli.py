@@ -501,7 +501,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--grab-dir", required=True, help="the GRAB folder (sequences + tools/)")
     p.add_argument("--mano-dir", required=True, help="folder with MANO_RIGHT.pkl")
     p.add_argument("--out", required=True)
-    p.add_argument("--objects", nargs="+", choices=OBJECT_NAMES)
+    p.add_argument(
+        "--objects",
+        nargs="+",
+        help="objects to import, by our name (cube_medium) or GRAB's (mug); 'all' adds the "
+        "non-convex ones, decomposed into convex pieces (default: the 12 convex objects)",
+    )
     p.add_argument("--intents", nargs="+", choices=INTENTS)
     p.add_argument("--workers", type=_positive, default=1, help="processes")
     p.add_argument("--no-transfer", action="store_true", help="skip the transfer pipeline")

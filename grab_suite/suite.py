@@ -26,7 +26,14 @@ from typing import Any
 from dm_control import composer
 from dm_control.utils import containers
 
-from grab_suite.data import Episode, load_episodes
+from grab_suite.data import (
+    EPISODES_ENV_VAR,
+    Episode,
+    embedded_episodes_dir,
+    load_episodes,
+    object_props,
+    read_objects,
+)
 from grab_suite.entities import PROP_SIZES, make_prop
 from grab_suite.environment import GraspEnvironment
 from grab_suite.tasks import TaskConfig, check_random, make_task
@@ -89,9 +96,11 @@ def _build(
         )
     names = sorted({e.object_name for e in chosen})
     params = config.physics_params
-    task = make_task(
-        {name: make_prop(name, params=params) for name in names}, episodes=chosen, config=config
-    )
+    props = {name: make_prop(name, params=params) for name in names if name in OBJECT_DOMAINS}
+    own = [name for name in names if name not in props]
+    if own:  # converted objects: their meshes are in the episode folder
+        props.update(object_props(_episode_folder(episodes), own, params))
+    task = make_task(props, episodes=chosen, config=config)
     # A diverging simulation ends its episode (flagged in the task's
     # episode_metrics) instead of raising PhysicsError into a training run.
     kwargs: dict[str, Any] = {
@@ -100,6 +109,23 @@ def _build(
     }
     kwargs.update(environment_kwargs or {})
     return GraspEnvironment(task, random_state=random, **kwargs)
+
+
+def _episode_folder(episodes: str | os.PathLike[str] | Sequence[Episode] | None) -> str:
+    if isinstance(episodes, (str, os.PathLike)):
+        return os.fspath(episodes)
+    return os.environ.get(EPISODES_ENV_VAR) or embedded_episodes_dir()
+
+
+def _converted_objects(episodes: Any) -> tuple[str, ...]:
+    """Objects of an episode folder that come with their own mesh (``read_objects``)."""
+    if episodes is not None and not isinstance(episodes, (str, os.PathLike)):
+        return ()
+    folder = _episode_folder(episodes)
+    try:
+        return tuple(read_objects(folder))
+    except FileNotFoundError:
+        return ()
 
 
 def _register() -> tuple[dict[str, containers.TaggedTasks], tuple[str, ...]]:
@@ -161,7 +187,9 @@ def load(
     """Returns the composer environment of a named task.
 
     Args:
-      domain_name: One of ``DOMAINS``.
+      domain_name: One of ``DOMAINS``, or an object converted with its mesh
+        into the episode folder (``grab-suite convert --objects all``; the
+        folder of ``task_kwargs['episodes']`` or ``$GRAB_SUITE_EPISODES``).
       task_name: One of ``TASK_NAMES``.
       task_kwargs: ``random`` (seed or RandomState, as in dm_control's
         suite), ``split`` (``all``/``train``/``test``), ``episodes`` (a
@@ -177,18 +205,28 @@ def load(
         or an invalid task option (the message names it).
       TypeError: unknown key in ``task_kwargs``.
     """
-    if domain_name not in _SUITES:
-        raise ValueError(f"unknown domain {domain_name!r}; valid: {', '.join(DOMAINS)}")
-    if task_name not in _SUITES[domain_name]:
-        raise ValueError(
-            f"unknown task {task_name!r} for domain {domain_name!r}; valid: "
-            f"{', '.join(_SUITES[domain_name])}"
-        )
     task_kwargs = dict(task_kwargs or {})
+    converted = () if domain_name in _SUITES else _converted_objects(task_kwargs.get("episodes"))
+    if domain_name not in _SUITES and domain_name not in converted:
+        extra = f"; converted objects in the episode folder: {', '.join(converted)}"
+        raise ValueError(
+            f"unknown domain {domain_name!r}; valid: {', '.join(DOMAINS)}"
+            + (extra if converted else "")
+        )
+    tasks = _SUITES.get(domain_name, _SUITES[OBJECT_DOMAINS[0]])
+    if task_name not in tasks:
+        raise ValueError(
+            f"unknown task {task_name!r} for domain {domain_name!r}; valid: {', '.join(tasks)}"
+        )
     unknown = sorted(set(task_kwargs) - set(_TASK_KWARGS))
     if unknown:
         raise TypeError(
             f"unknown task_kwargs {unknown} for {domain_name}/{task_name}; valid: "
             f"{', '.join(_TASK_KWARGS)}"
+        )
+    if domain_name in converted:
+        reward, slip = _TASK_VARIANTS[task_name]
+        return _build(
+            domain_name, reward, slip, environment_kwargs=environment_kwargs, **task_kwargs
         )
     return _SUITES[domain_name][task_name](environment_kwargs=environment_kwargs, **task_kwargs)

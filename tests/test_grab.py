@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from grab_suite.data import grab, load_episodes
 from grab_suite.data.mano import TIP_VERTEX_IDS, load_mano
-from grab_suite.entities import SEGMENTS, HandSkeleton
+from grab_suite.entities import SEGMENTS, Decomposition, HandSkeleton
 from grab_suite.entities.kinematics import joint_axes
 
 SKELETON = HandSkeleton.default()
@@ -321,3 +321,134 @@ def test_subject_id_cannot_steer_the_output_path(tmp_path, mano_file):
     (skipped,) = report["skipped"]
     assert "'sbj_id'" in skipped["reason"] and str(path) in skipped["reason"]
     assert not list(tmp_path.glob("escaped*"))
+
+
+# -- GRAB's non-convex objects ------------------------------------------------
+
+# A quick CoACD setting for the test's mug, given to convert and to the synthesis.
+FAST = Decomposition(threshold=0.08, max_pieces=12, resolution=500, mcts_iterations=40)
+
+
+def _mug() -> trimesh.Trimesh:
+    """A mug: an open cylinder wall 5 mm thick on a base, and a torus handle (closed parts)."""
+    wall = trimesh.creation.annulus(r_min=0.035, r_max=0.04, height=0.09, sections=32)
+    base = trimesh.creation.cylinder(radius=0.0349, height=0.008, sections=31)  # no shared edges
+    base.apply_translation([0, 0, -0.041])
+    handle = trimesh.creation.torus(
+        major_radius=0.022, minor_radius=0.006, major_sections=24, minor_sections=8
+    )
+    handle.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    handle.apply_translation([0.0605, 0, 0])  # through the wall's outer face
+    return trimesh.util.concatenate([wall, base, handle])
+
+
+def _write_held_sequence(grab_dir, episode, mesh_file, com):
+    """A GRAB sequence of a synthesised episode: its wrist path, grasp and object pose."""
+    hand_transl = np.asarray(episode.wrist_pos)
+    hand_quat = np.asarray(episode.wrist_quat)
+    hand_rot = Rotation.from_quat(np.roll(hand_quat, -1, axis=1)).as_matrix()
+    rel = Rotation.from_quat(np.roll(episode.object_quat, -1)).as_matrix()
+    world_rot = hand_rot @ rel
+    # GRAB's transl is the mesh origin's; the episode's object position is its COM's.
+    obj_transl = hand_transl + np.einsum("tij,j->ti", hand_rot, episode.object_pos - rel @ com)
+    n = len(hand_transl)
+    contact = np.zeros((n, 10475), dtype=np.int64)
+    parts = {"thumb": 53, "index": 41, "middle": 44, "pinky": 47, "ring": 50}
+    for vertex, finger in enumerate(episode.contact_fingers):
+        contact[:, 100 * (vertex + 1)] = parts[finger]
+    vtemp = grab_dir / "tools" / "subject_meshes" / "male" / "s1_rhand.ply"
+    vtemp.parent.mkdir(parents=True, exist_ok=True)
+    model = _hand_like_mano()
+    trimesh.Trimesh(model["v_template"], model["f"], process=False).export(vtemp)
+    seq = {
+        "framerate": float(episode.frame_rate),
+        "n_frames": n,
+        "obj_name": "mug",
+        "motion_intent": episode.intent,
+        "sbj_id": "s1",
+        "gender": "male",
+        "rhand": {
+            "params": {
+                "global_orient": Rotation.from_matrix(hand_rot).as_rotvec(),
+                "transl": hand_transl,
+                "fullpose": np.tile(_fullpose(np.asarray(episode.initial_qpos)), (n, 1)),
+                "hand_pose": np.zeros((n, 24)),
+            },
+            "vtemp": "tools/subject_meshes/male/s1_rhand.ply",
+        },
+        "object": {
+            "params": {
+                "global_orient": Rotation.from_matrix(
+                    np.transpose(world_rot, (0, 2, 1))
+                ).as_rotvec(),
+                "transl": obj_transl,
+            },
+            "object_mesh": os.path.relpath(mesh_file, grab_dir),
+        },
+        "contact": {"body": contact, "object": np.zeros((n, 10))},
+    }
+    path = grab_dir / "grab" / "s1" / f"mug_{episode.intent}.npz"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, **{k: np.array(v, dtype=object) for k, v in seq.items()})
+    return path
+
+
+def test_a_mug_converts_transfers_and_runs_as_a_task(tmp_path, mano_file, monkeypatch):
+    from grab_suite import suite
+    from grab_suite.entities import MeshProp
+    from grab_suite.entities.meshes import repaired
+    from grab_suite.scene import PropSpec
+    from grab_suite.synthesis import Subject, SyntheticConfig, synthesize_episode
+    from grab_suite.transfer import is_usable, transfer_directory
+
+    grab_dir = tmp_path / "GRAB"
+    mesh_file = grab_dir / "tools" / "object_meshes" / "contact_meshes" / "mug.ply"
+    mesh_file.parent.mkdir(parents=True)
+    _mug().export(mesh_file)
+    # The person's grasp: one the generator makes for this hand (the stand-in
+    # MANO's skeleton) around the mug, decomposed as convert will have it.
+    prop = MeshProp.from_file(mesh_file, name="mug", decomposition=FAST)
+    assert len(prop.collision_geoms) >= 3 and prop.convexity < 0.5 and prop.repair is None
+    subject = Subject("s1", "male", 189.0, 87.0, SKELETON)
+    held = synthesize_episode(subject, PropSpec.of(prop), "lift", SyntheticConfig())
+    mesh = trimesh.load(mesh_file, force="mesh")
+    com = repaired(mesh, str(mesh_file))[0].center_mass
+    _write_held_sequence(grab_dir, held, mesh_file, com)
+    _write_sequence(grab_dir)  # and a convex object's sequence beside it
+
+    out = tmp_path / "out"
+    without = grab.convert_grab(grab_dir, mano_file, tmp_path / "convex", progress=False)
+    assert without["n_episodes"] == 1 and "--objects all" in without["skipped"][0]["reason"]
+    report = grab.convert_grab(
+        grab_dir, mano_file, out, objects="all", decomposition=FAST, progress=False
+    )
+    assert report["n_episodes"] == 2, report["skipped"]
+    manifest = json.loads((out / "manifest.json").read_text())
+    entry = manifest["objects"]["mug"]
+    assert entry["mesh"] == os.path.join("objects", "mug.ply")
+    assert (out / entry["mesh"]).read_bytes() == mesh_file.read_bytes()
+    (mug,) = load_episodes(out, objects=["mug"])
+    assert mug.source == "grab" and mug.object_name == "mug"
+    np.testing.assert_allclose(mug.initial_qpos, held.initial_qpos, atol=2e-3)
+    np.testing.assert_allclose(mug.object_pos, held.object_pos, atol=1e-6)
+
+    # Transfer finds the mesh in the folder.
+    transfer_directory(out, progress=False)
+    (mug,) = load_episodes(out, objects=["mug"])
+    assert mug.transferred and is_usable(mug), mug.metadata.get("transfer")
+    assert "mug" in json.loads((out / "manifest.json").read_text())["objects"]
+
+    # suite.load knows the converted object once its episodes are there, not before.
+    with pytest.raises(ValueError, match="unknown domain 'mug'"):
+        suite.load("mug", "stabilize_constant")
+    env = suite.load("mug", "stabilize_constant", task_kwargs={"episodes": str(out), "random": 0})
+    assert len(env.task.prop.collision_geoms) >= 3
+    timestep = env.reset()
+    steps = 0
+    while not timestep.last() and steps < 30:
+        timestep = env.step(env.task.initial_joint_forces)
+        assert np.isfinite(timestep.reward)
+        steps += 1
+    assert env.task.episode_metrics["stable_duration_s"] > 0.0
+    monkeypatch.setenv("GRAB_SUITE_EPISODES", str(out))
+    assert suite.load("mug", "stabilize_constant_noslip").task.episodes[0].id == mug.id

@@ -29,6 +29,7 @@ import hashlib
 import io
 import json
 import os
+import re
 import zipfile
 from collections.abc import Iterable, Mapping, Sequence
 from importlib import resources
@@ -36,7 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from grab_suite.entities import FINGERS, PROP_SIZES, HandSkeleton
+from grab_suite import physics_defaults
+from grab_suite.entities import FINGERS, PROP_SIZES, Decomposition, HandSkeleton, MeshProp
 from grab_suite.fileio import write_npz, write_text
 
 __all__ = [
@@ -53,9 +55,11 @@ __all__ = [
     "assign_splits",
     "embedded_episodes_dir",
     "is_file_name",
+    "is_object_name",
     "load_episode",
     "load_episodes",
     "read_manifest",
+    "read_objects",
     "save_episode",
     "stored",
     "write_episode_dir",
@@ -92,7 +96,10 @@ class Episode:
     Attributes:
       id: Unique id, e.g. ``s1_cube_medium_lift_0``.
       subject: Subject id.
-      object_name: One of ``OBJECT_NAMES`` (any prop name for stand-in grasps).
+      object_name: One of ``OBJECT_NAMES`` for synthetic grasps; any GRAB object
+        (``is_object_name``) for GRAB ones, whose mesh the episode folder's
+        manifest lists under ``objects`` unless it is one of ``OBJECT_NAMES``;
+        any prop name for stand-in grasps.
       intent: One of ``INTENTS`` (``"hold"``, a still wrist, for stand-in grasps).
       source: ``"grab"``, ``"synthetic"`` or ``"stand_in"``.
       frame_rate: Samples per second of the wrist trajectory (GRAB: 120 Hz).
@@ -195,11 +202,18 @@ def _validate(ep: Episode, where: str) -> None:
             raise _fail(where, key, f"must be a string, got {type(getattr(ep, key)).__name__}")
     if not ep.id:
         raise _fail(where, "id", "must not be empty")
-    if ep.source != "stand_in" and ep.object_name not in OBJECT_NAMES:
+    if ep.source == "synthetic" and ep.object_name not in OBJECT_NAMES:
         raise _fail(
             where,
             "object_name",
             f"unknown object {ep.object_name!r}; valid: {', '.join(OBJECT_NAMES)}",
+        )
+    if ep.source == "grab" and not is_object_name(ep.object_name):
+        raise _fail(
+            where,
+            "object_name",
+            f"{ep.object_name!r} is not an object name (lower-case letters, digits and "
+            f"underscores, starting with a letter)",
         )
     if ep.intent not in INTENTS and not (ep.source == "stand_in" and ep.intent == "hold"):
         raise _fail(where, "intent", f"unknown intent {ep.intent!r}; valid: {', '.join(INTENTS)}")
@@ -597,17 +611,29 @@ def is_file_name(name: str) -> bool:
     return name not in ("", ".", "..") and not any(c in name for c in "/\\\0")
 
 
+_OBJECT_NAME = re.compile(r"[a-z][a-z0-9_]{0,63}")
+
+
+def is_object_name(name: str) -> bool:
+    """Whether ``name`` can name an object: lower-case letters, digits, ``_``; a letter first."""
+    return isinstance(name, str) and _OBJECT_NAME.fullmatch(name) is not None
+
+
 def write_episode_dir(
     directory: str | os.PathLike[str],
     episodes: Sequence[Episode],
     *,
     report: Mapping[str, Any] | None = None,
+    objects: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> str:
     """Writes episodes and then their manifest into ``directory``; returns the manifest path.
 
     Each episode goes to ``episodes/<id>.npz``, so ids must be plain file
     names (:func:`is_file_name`). The manifest is written last and
     atomically, so a reader never sees a manifest naming missing files.
+    ``objects`` are the folder's own object meshes (``read_objects``): name
+    -> ``{"mesh": path inside the folder, "scale": ..., "decomposition":
+    {...}}``, for episodes of objects that are not ``OBJECT_NAMES``.
     """
     directory = os.fspath(directory)
     for ep in episodes:
@@ -636,9 +662,84 @@ def write_episode_dir(
         "episodes": entries,
         "report": dict(report or {}),
     }
+    if objects:
+        manifest["objects"] = {name: dict(entry) for name, entry in objects.items()}
+        _check_objects(os.path.join(directory, MANIFEST), directory, manifest["objects"])
     path = os.path.join(directory, MANIFEST)
     write_text(path, json.dumps(manifest, indent=1, sort_keys=True))
     return path
+
+
+def _check_objects(path: str, directory: str, objects: Any) -> None:
+    """Checks a manifest's ``objects``: names, mesh files inside ``directory``, scales."""
+    if not isinstance(objects, dict):
+        raise _fail(path, "objects", f"must be an object, got {type(objects).__name__}")
+    for name, entry in objects.items():
+        where = f"{path}: objects[{name!r}]"
+        if not is_object_name(name):
+            raise EpisodeFormatError(f"{where}: {name!r} is not an object name")
+        if name in OBJECT_NAMES:
+            raise EpisodeFormatError(f"{where}: {name!r} is a built-in object; drop its mesh")
+        if not isinstance(entry, dict) or not isinstance(entry.get("mesh"), str):
+            raise _fail(where, "mesh", "must be a path, relative to the folder, to a mesh file")
+        _entry_file(directory, {"file": entry["mesh"]}, where)
+        scale = entry.get("scale", 1.0)
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale > 0:
+            raise _fail(where, "scale", f"must be a positive number, got {scale!r}")
+        if not isinstance(entry.get("decomposition", {}), dict):
+            raise _fail(where, "decomposition", "must be an object of Decomposition fields")
+
+
+def read_objects(directory: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
+    """The object meshes an episode folder's manifest lists (``{}`` if none), paths resolved.
+
+    Each value has ``mesh`` (the real path of the file, inside the folder),
+    ``scale`` and ``decomposition`` (``Decomposition`` fields).
+    """
+    directory = os.fspath(directory)
+    manifest = read_manifest(directory)
+    found = {}
+    for name, entry in manifest.get("objects", {}).items():
+        where = f"{os.path.join(directory, MANIFEST)}: objects[{name!r}]"
+        found[name] = {
+            "mesh": _entry_file(directory, {"file": entry["mesh"]}, where),
+            "scale": float(entry.get("scale", 1.0)),
+            "decomposition": dict(entry.get("decomposition", {})),
+        }
+    return found
+
+
+def object_props(
+    directory: str | os.PathLike[str],
+    names: Iterable[str] | None = None,
+    params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT,
+) -> dict[str, MeshProp]:
+    """Props of the object meshes an episode folder lists (``read_objects``), by name.
+
+    Each is a ``MeshProp`` of its mesh file, at its scale, decomposed with its
+    settings (cached, see ``grab_suite.entities.meshes``).
+
+    Raises:
+      ValueError: a name the folder does not list, or a bad mesh (named).
+    """
+    listed = read_objects(directory)
+    wanted = list(listed) if names is None else list(names)
+    missing = [n for n in wanted if n not in listed]
+    if missing:
+        raise ValueError(
+            f"{os.fspath(directory)}: its manifest lists no mesh for objects {missing}; "
+            f"listed: {', '.join(listed) or 'none'}"
+        )
+    return {
+        name: MeshProp.from_file(
+            listed[name]["mesh"],
+            scale=listed[name]["scale"],
+            name=name,
+            decomposition=Decomposition(**listed[name]["decomposition"]),
+            params=params,
+        )
+        for name in wanted
+    }
 
 
 # Keys every manifest entry has; all are non-empty strings.
@@ -737,6 +838,8 @@ def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
     if not isinstance(manifest.get("report", {}), dict):
         raise _fail(path, "report", f"must be an object, got {type(manifest['report']).__name__}")
     _check_entries(path, directory, manifest["episodes"])
+    if "objects" in manifest:
+        _check_objects(path, directory, manifest["objects"])
     return manifest
 
 
@@ -773,9 +876,6 @@ def load_episodes(
     """
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; valid: {', '.join(SPLITS)}")
-    for name in objects or ():
-        if name not in OBJECT_NAMES:
-            raise ValueError(f"unknown object {name!r}; valid: {', '.join(OBJECT_NAMES)}")
     for name in intents or ():
         if name not in INTENTS:
             raise ValueError(f"unknown intent {name!r}; valid: {', '.join(INTENTS)}")
@@ -783,6 +883,10 @@ def load_episodes(
         source = os.environ.get(EPISODES_ENV_VAR) or embedded_episodes_dir()
     directory = os.fspath(source)
     manifest = read_manifest(directory)
+    known = (*OBJECT_NAMES, *manifest.get("objects", {}))
+    for name in objects or ():
+        if name not in known:
+            raise ValueError(f"unknown object {name!r}; valid: {', '.join(known)}")
     path = os.path.join(directory, MANIFEST)
     entries = manifest["episodes"]
     # The files, not the manifest, say what each episode is. Entries the

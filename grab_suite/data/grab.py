@@ -11,7 +11,10 @@ Those object arrays are pickles; :func:`read_sequence` unpickles them with
 an unpickler that resolves only built-in containers and NumPy array types,
 so a sequence file cannot run code.
 
-For each sequence of a convex object (thesis Sec. 3.5) and a known intent:
+For each sequence of a convex object (thesis Sec. 3.5), or of any object
+when asked (``objects='all'``: the object's mesh is copied into the episode
+folder and decomposed into convex pieces when its prop is built), and a
+known intent:
 
 1. The right hand is posed with MANO (``grab_suite.data.mano``) on the
    subject's template: 16 joints + 5 fingertips per frame.
@@ -33,7 +36,9 @@ For each sequence of a convex object (thesis Sec. 3.5) and a known intent:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
+import warnings
 import zipfile
 from collections.abc import Mapping, Sequence
 from typing import Any, BinaryIO
@@ -43,11 +48,20 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from grab_suite.data._pickle import RefusedGlobalError, RestrictedUnpickler
-from grab_suite.data.episode import INTENTS, Episode, is_file_name, write_episode_dir
+from grab_suite.data.episode import (
+    INTENTS,
+    OBJECT_NAMES,
+    Episode,
+    is_file_name,
+    is_object_name,
+    write_episode_dir,
+)
 from grab_suite.data.mano import ManoModel, load_mano, mano_forward
 from grab_suite.data.retarget import fit_joint_angles, wrist_frame
 from grab_suite.data.trajectory import WristTrajectory
-from grab_suite.entities import FINGERS, SEGMENTS, HandSkeleton
+from grab_suite.entities import FINGERS, SEGMENTS, Decomposition, HandSkeleton
+from grab_suite.entities.meshes import repaired
+from grab_suite.fileio import write_bytes
 from grab_suite.geometry import wxyz
 
 __all__ = [
@@ -356,11 +370,29 @@ def _template(path: str) -> np.ndarray:
 
 
 def _object_centre(mesh_path: str | None) -> np.ndarray:
-    """Centre of mass of the GRAB object mesh in its own frame (0 if no mesh)."""
+    """Centre of mass of the GRAB object mesh in its own frame (0 if no mesh).
+
+    That of the mesh as ``MeshProp`` closes it (``grab_suite.entities.meshes.
+    repaired``), so that the episode's object pose is that of the prop's body.
+    """
     if mesh_path is None or not os.path.isfile(mesh_path):
         return np.zeros(3)
     mesh = trimesh.load(mesh_path, force="mesh")
-    return np.asarray(mesh.center_mass if mesh.is_watertight else mesh.centroid)
+    if mesh.is_watertight:
+        return np.asarray(mesh.center_mass)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # MeshProp warns when the mesh is built
+        closed, _ = repaired(mesh, mesh_path)
+    return np.asarray(closed.center_mass)
+
+
+def _selected(objects: Sequence[str] | str | None, grab_name: str, ours: str | None) -> bool:
+    """Whether a GRAB object is selected: by our name, its GRAB name, or ``"all"``."""
+    if objects is None:
+        return ours is not None
+    if isinstance(objects, str):
+        objects = (objects,)
+    return "all" in objects or grab_name in objects or (ours is not None and ours in objects)
 
 
 def convert_sequence(
@@ -368,24 +400,40 @@ def convert_sequence(
     mano: ManoModel,
     *,
     grab_dir: str | None = None,
-    objects: Sequence[str] | None = None,
+    objects: Sequence[str] | str | None = None,
     intents: Sequence[str] | None = None,
 ) -> Episode:
     """Converts one GRAB sequence into an episode.
 
+    ``objects`` selects by our names (``cube_medium``) or GRAB's (``mug``);
+    ``"all"`` takes every object, the non-convex ones (under their GRAB name,
+    their mesh listed in the episode folder) included; None takes the 12
+    convex ones.
+
     Raises:
-      GrabSequenceError: the sequence is skipped (non-convex object, other
-        intent, no stable grasp, bad data); the message says why.
+      GrabSequenceError: the sequence is skipped (a non-convex object not
+        selected, another intent, no stable grasp, bad data); the message
+        says why.
     """
     seq = read_sequence(path, grab_dir)
-    if seq.object_name not in CONVEX_GRAB_OBJECTS:
+    ours = CONVEX_GRAB_OBJECTS.get(seq.object_name)
+    if objects is None and ours is None:
         raise GrabSequenceError(
-            f"{seq.path}: object {seq.object_name!r} is not one of the "
-            f"convex objects (thesis Sec. 3.5)"
+            f"{seq.path}: object {seq.object_name!r} is not one of the convex objects "
+            f"(thesis Sec. 3.5); pass objects='all' (--objects all) to import it with "
+            f"convex decomposition"
         )
-    object_name = CONVEX_GRAB_OBJECTS[seq.object_name]
-    if objects is not None and object_name not in objects:
-        raise GrabSequenceError(f"{seq.path}: object {object_name!r} not selected")
+    if not _selected(objects, seq.object_name, ours):
+        raise GrabSequenceError(f"{seq.path}: object {ours or seq.object_name!r} not selected")
+    if ours is None:
+        if not is_object_name(seq.object_name):
+            raise GrabSequenceError(f"{seq.path}: {seq.object_name!r} is not an object name")
+        if seq.object_mesh is None or not os.path.isfile(seq.object_mesh):
+            raise GrabSequenceError(
+                f"{seq.path}: object {seq.object_name!r} needs its mesh, "
+                f"{seq.object_mesh or 'object.object_mesh'}, which is missing"
+            )
+    object_name = ours or seq.object_name
     if seq.intent not in INTENTS:
         raise GrabSequenceError(
             f"{seq.path}: intent {seq.intent!r} is not one of {', '.join(INTENTS)}"
@@ -453,6 +501,7 @@ def convert_sequence(
             "gender": seq.gender,
             "first_frame": int(start),
             "last_frame": int(end),
+            **({"object_mesh": os.path.abspath(seq.object_mesh)} if ours is None else {}),
             "max_linear_acceleration_m_s2": trajectory.max_linear_acceleration,
             "max_angular_acceleration_rad_s2": trajectory.max_angular_acceleration,
         },
@@ -493,15 +542,19 @@ def convert_grab(
     mano_path: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
     *,
-    objects: Sequence[str] | None = None,
+    objects: Sequence[str] | str | None = None,
     intents: Sequence[str] | None = None,
     workers: int = 1,
     progress: bool = True,
+    decomposition: Decomposition = Decomposition(),
 ) -> dict[str, Any]:
     """Converts every usable GRAB sequence below ``grab_dir`` into ``out_dir``.
 
     Sequences that cannot be used are skipped and listed in the report (in
-    the manifest's ``report`` and returned); the run goes on.
+    the manifest's ``report`` and returned); the run goes on. ``objects`` is
+    as in :func:`convert_sequence`; the meshes of non-convex objects are
+    copied into ``out_dir/objects`` and listed in the manifest with
+    ``decomposition``, the CoACD settings their props are built with.
 
     Returns:
       The conversion report: counts, skipped sequences with reasons, timing.
@@ -545,5 +598,31 @@ def convert_grab(
         if episodes
         else None,
     }
-    write_episode_dir(out_dir, episodes, report=report)
+    write_episode_dir(
+        out_dir, episodes, report=report, objects=_copy_meshes(out_dir, episodes, decomposition)
+    )
     return report
+
+
+def _copy_meshes(
+    out_dir: str | os.PathLike[str], episodes: Sequence[Episode], decomposition: Decomposition
+) -> dict[str, dict[str, Any]]:
+    """Copies the meshes of the non-convex objects into ``out_dir/objects``; their entries."""
+    objects: dict[str, dict[str, Any]] = {}
+    for episode in episodes:
+        name = episode.object_name
+        if name in OBJECT_NAMES or name in objects:
+            continue
+        source = episode.metadata["object_mesh"]
+        file = os.path.join("objects", name + os.path.splitext(source)[1].lower())
+        with open(source, "rb") as f:
+            data = f.read()
+        write_bytes(os.path.join(os.fspath(out_dir), file), data)
+        objects[name] = {
+            "mesh": file,
+            "scale": 1.0,  # GRAB's object meshes are in metres
+            "sha256": hashlib.sha256(data).hexdigest(),
+            "decomposition": dataclasses.asdict(decomposition),
+            "grab_mesh": os.path.abspath(source),
+        }
+    return objects

@@ -64,6 +64,7 @@ from grab_suite.data import Episode, episode_trajectory
 from grab_suite.data.episode import (
     OBJECT_NAMES,
     load_episodes,
+    object_props,
     read_manifest,
     write_episode_dir,
 )
@@ -521,9 +522,15 @@ def transfer_directory(
     episodes = load_episodes(directory)
     key = transfer_key(config, params)
     todo = [e for e in episodes if force or e.transfer_key != key]
+    # Objects that are not GRAB's convex ones come with their meshes in the folder.
+    own = sorted({e.object_name for e in todo} & set(manifest.get("objects", {})))
+    props = list(object_props(directory, own, params).values()) if own else None
     t0 = time.perf_counter()
     done = {
-        e.id: e for e in transfer_episodes(todo, config, params, workers=workers, progress=progress)
+        e.id: e
+        for e in transfer_episodes(
+            todo, config, params, workers=workers, progress=progress, props=props
+        )
     }
     elapsed = time.perf_counter() - t0
     result = [done.get(e.id, e) for e in episodes]
@@ -539,5 +546,5 @@ def transfer_directory(
         "episodes_per_second": len(todo) / elapsed if todo and elapsed > 0 else None,
         "workers": workers,
     }
-    write_episode_dir(directory, result, report=report)
+    write_episode_dir(directory, result, report=report, objects=manifest.get("objects"))
     return report["transfer"]
