@@ -112,3 +112,26 @@ def test_verbose_turns_on_debug_logging(capsys):
     assert cli.main(["tasks"]) == 0
     logging.getLogger("grab_suite.test").info("not shown")
     assert "not shown" not in capsys.readouterr().err
+
+
+def test_compose_builds_a_task_around_a_mesh_and_prints_its_baseline(tmp_path, capsys):
+    import trimesh
+
+    mesh = tmp_path / "soap.stl"
+    trimesh.creation.box(extents=[60.0, 40.0, 25.0]).export(mesh)  # millimetres
+    out = tmp_path / "compose"
+    args = ["compose", str(mesh), "--scale", "0.001", "--mass", "0.1"]
+    args += ["--subjects", "1", "--intents", "lift", "pass", "--out", str(out)]
+    assert cli.main(args) == 0
+    printed = capsys.readouterr().out
+    report = json.loads((out / "compose.json").read_text())
+    assert report["name"] == "soap" and report["attempts"] == 2 and report["pieces"] == 1
+    assert report["mass_kg"] == pytest.approx(0.1)
+    assert report["usable"] == len(report["episodes"]) >= 1
+    durations = [e["stable_duration_s"] for e in report["episodes"]]
+    assert report["mean_stable_duration_s"] == pytest.approx(sum(durations) / len(durations))
+    assert "constant-force baseline on soap" in printed and f"{report['usable']}" in printed
+    assert (out / "soap.mp4").stat().st_size > 1000
+    # Forgetting the scale is refused with the one that fixes it, before any work.
+    assert cli.main(["compose", str(mesh), "--out", str(out)]) == 2
+    assert "scale=0.001" in capsys.readouterr().err
