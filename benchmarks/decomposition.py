@@ -6,8 +6,9 @@ For each mesh (default: a mug made of trimesh primitives, so that the script
 runs anywhere): the time to decompose it with the default CoACD settings into
 a fresh cache, and the time to build the same prop again from the cache. Then
 the cost of a slip-aware and a plain env.step of a task holding that mesh
-decomposed into 1 (its convex hull), 8 and 32 pieces, each measured side by
-side in this one run and given as a ratio to the 1-piece step. The tasks hold
+decomposed into 1 (its convex hull), 8 and 32 pieces, measured side by side
+in this one run (round-robin, best of the repeats) and given as a ratio to
+the 1-piece step. The tasks hold
 a stand-in grasp (a still wrist; ``grab_suite.tasks.stand_in_episode``) with
 constant joint forces, so that only the object's geometry differs.
 """
@@ -15,6 +16,7 @@ constant joint forces, so that only the object's geometry differs.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import tempfile
 import time
@@ -38,29 +40,28 @@ def _mug() -> trimesh.Trimesh:
     return trimesh.util.concatenate([wall, base, handle])
 
 
-def _step_seconds(prop: MeshProp, steps: int, repeats: int) -> dict[str, float]:
-    """Best-of-``repeats`` seconds per env.step, slip-aware and plain, under constant forces."""
+def _stepper(make_prop, steps: int):
+    """A timer of slip-aware and plain env.steps of tasks holding props from ``make_prop()``."""
     from dm_control import composer
     from grab_suite.tasks import make_task, stand_in_episode
 
-    episode = stand_in_episode(prop, duration=(steps + 1) * 0.01 + 0.1)
-    out = {}
+    episode = stand_in_episode(make_prop(), duration=(steps + 1) * 0.01 + 0.1)
+    envs = {}
     for name, preset in (("slip", "full"), ("noslip", "no_slip")):
-        task = make_task(prop, episodes=[episode], observation_settings=preset)
-        env = composer.Environment(task, random_state=0, strip_singleton_obs_buffer_dim=True)
-        best = np.inf
-        for _ in range(repeats):
-            env.reset()
-            action = task.initial_joint_forces
-            t0 = time.perf_counter()
-            for _ in range(steps):
-                if env.step(action).last():
-                    env.reset()
-            best = min(best, (time.perf_counter() - t0) / steps)
-        env.close()
-        prop.detach()
-        out[name] = best
-    return out
+        task = make_task(make_prop(), episodes=[episode], observation_settings=preset)
+        envs[name] = composer.Environment(task, random_state=0, strip_singleton_obs_buffer_dim=True)
+
+    def run(name: str) -> float:
+        env = envs[name]
+        env.reset()
+        action = env.task.initial_joint_forces
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            if env.step(action).last():
+                env.reset()
+        return (time.perf_counter() - t0) / steps
+
+    return run
 
 
 def main() -> None:
@@ -71,14 +72,16 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     warnings.simplefilter("ignore")
-    meshes = []
+    user_cache = os.environ.get("GRAB_SUITE_CACHE")
     with tempfile.TemporaryDirectory() as tmp:
+        meshes = []
         if not args.mesh:
             path = os.path.join(tmp, "mug.ply")
             _mug().export(path)
             meshes.append((path, 1.0))
         scales = args.scale or [1.0] * len(args.mesh)
         meshes += list(zip(args.mesh, scales))
+        # Decomposition into a fresh cache, then the same prop from that cache.
         os.environ["GRAB_SUITE_CACHE"] = os.path.join(tmp, "cache")
         print("| mesh | convexity | pieces | decomposition (s) | cache hit (s) |")
         print("|---|---|---|---|---|")
@@ -89,32 +92,45 @@ def main() -> None:
             t0 = time.perf_counter()
             MeshProp.from_file(path, scale=scale)
             hit = time.perf_counter() - t0
-            name = os.path.basename(path)
             print(
-                f"| {name} | {prop.convexity:.3f} | {len(prop.collision_geoms)} | "
-                f"{fresh:.2f} | {hit:.3f} |"
+                f"| {os.path.basename(path)} | {prop.convexity:.3f} | "
+                f"{len(prop.collision_geoms)} | {fresh:.2f} | {hit:.3f} |"
             )
+        # The step cost by pieces: the first mesh as its hull, and capped at 8 and 32
+        # pieces (a low concavity threshold, so that CoACD reaches the cap).
         path, scale = meshes[0]
+        hull = trimesh.load(path, force="mesh").convex_hull
+        hull.apply_scale(scale)
+        makers = {
+            1: lambda: MeshProp(hull, name="hull"),
+            **{
+                cap: functools.partial(
+                    MeshProp.from_file,
+                    path,
+                    scale=scale,
+                    decomposition=Decomposition(threshold=0.02, max_pieces=cap),
+                )
+                for cap in (8, 32)
+            },
+        }
+        pieces = {cap: len(make().collision_geoms) for cap, make in makers.items()}
+        timers = {cap: _stepper(make, args.steps) for cap, make in makers.items()}
+        if user_cache is not None:
+            os.environ["GRAB_SUITE_CACHE"] = user_cache
+        # Round-robin repeats, so that any load on the machine falls on all alike.
+        best = {(cap, kind): np.inf for cap in timers for kind in ("slip", "noslip")}
+        for _ in range(args.repeats):
+            for cap, run in timers.items():
+                for kind in ("slip", "noslip"):
+                    best[cap, kind] = min(best[cap, kind], run(kind))
         print(f"\nenv.step of a task holding {os.path.basename(path)}, by collision pieces")
         print("| pieces | slip-aware step (ms) | ratio | plain step (ms) | ratio |")
         print("|---|---|---|---|---|")
-        base = None
-        for cap in (1, 8, 32):
-            if cap == 1:
-                hull = trimesh.load(path, force="mesh").convex_hull
-                prop = MeshProp(hull.apply_scale(scale), name="hull")
-            else:
-                prop = MeshProp.from_file(
-                    path,
-                    scale=scale,
-                    decomposition=Decomposition(threshold=0.01, max_pieces=cap),
-                )
-            seconds = _step_seconds(prop, args.steps, args.repeats)
-            base = base or seconds
+        for cap in timers:
+            slip, plain = best[cap, "slip"], best[cap, "noslip"]
             print(
-                f"| {len(prop.collision_geoms)} | {1e3 * seconds['slip']:.2f} | "
-                f"{seconds['slip'] / base['slip']:.2f} | {1e3 * seconds['noslip']:.2f} | "
-                f"{seconds['noslip'] / base['noslip']:.2f} |"
+                f"| {pieces[cap]} | {1e3 * slip:.2f} | {slip / best[1, 'slip']:.2f} | "
+                f"{1e3 * plain:.2f} | {plain / best[1, 'noslip']:.2f} |"
             )
 
 
