@@ -16,6 +16,7 @@ from grab_suite.data.episode import (
     assign_splits,
     load_episode,
     load_episodes,
+    read_objects,
     save_episode,
     stored,
     write_episode_dir,
@@ -373,8 +374,8 @@ def test_directory_errors(tmp_path):
         load_episodes(tmp_path)
     with pytest.raises(ValueError, match="unknown split 'val'"):
         load_episodes(tmp_path, split="val")
-    with pytest.raises(ValueError, match="unknown object 'mug'"):
-        load_episodes(tmp_path, objects=["mug"])
+    with pytest.raises(ValueError, match="unknown object 'Mug!'"):
+        load_episodes(tmp_path, objects=["Mug!"])  # refused before the folder is read
     (tmp_path / "manifest.json").write_text("{")
     with pytest.raises(EpisodeFormatError, match="manifest.json"):
         load_episodes(tmp_path)
@@ -384,6 +385,10 @@ def test_directory_errors(tmp_path):
         load_episodes(tmp_path)
     with pytest.raises(ValueError, match="duplicate"):
         write_episode_dir(tmp_path, [make_episode(0), make_episode(0)])
+    # A name the folder's manifest lists no mesh for is unknown there.
+    write_episode_dir(tmp_path, [make_episode(0)])
+    with pytest.raises(ValueError, match="unknown object 'mug'; valid: cube_small"):
+        load_episodes(tmp_path, objects=["mug"])
 
 
 def _small_dir(path, n=5):
@@ -552,3 +557,24 @@ def test_a_file_rewritten_in_place_is_read_afresh(tmp_path):
     arrays = ep_mod._read_arrays(os.fspath(path))
     arrays["initial_qpos"][0] = np.nan
     assert np.isfinite(load_episode(path).initial_qpos).all()
+
+
+def test_object_meshes_must_lie_in_the_folder_and_be_listed_by_name(tmp_path):
+    (tmp_path / "objects").mkdir()
+    (tmp_path / "objects" / "mug.ply").write_bytes(b"ply")
+    good = {"mug": {"mesh": "objects/mug.ply", "scale": 1.0}}
+    write_episode_dir(tmp_path, [make_episode(0)], objects=good)
+    (listed,) = read_objects(tmp_path).values()
+    assert listed["mesh"] == os.path.realpath(tmp_path / "objects" / "mug.ply")
+    for bad, match in (
+        ({"mug": {"mesh": "../mug.ply"}}, r"objects\['mug'\].*outside"),
+        ({"mug": {"mesh": str(tmp_path / "objects" / "mug.ply")}}, "absolute path"),
+        ({"mug": {"mesh": "objects/mug.ply", "scale": -1}}, "scale.*positive"),
+        ({"Mug!": {"mesh": "objects/mug.ply"}}, "not an object name"),
+        ({"cube_small": {"mesh": "objects/mug.ply"}}, "built-in object"),
+    ):
+        manifest = json.loads((tmp_path / "manifest.json").read_text())
+        manifest["objects"] = bad
+        (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+        with pytest.raises(EpisodeFormatError, match=match):
+            load_episodes(tmp_path)

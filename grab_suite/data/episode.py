@@ -58,6 +58,7 @@ __all__ = [
     "is_object_name",
     "load_episode",
     "load_episodes",
+    "object_props",
     "read_manifest",
     "read_objects",
     "save_episode",
@@ -879,6 +880,9 @@ def load_episodes(
     for name in intents or ():
         if name not in INTENTS:
             raise ValueError(f"unknown intent {name!r}; valid: {', '.join(INTENTS)}")
+    for name in objects or ():
+        if name not in OBJECT_NAMES and not is_object_name(name):
+            raise ValueError(f"unknown object {name!r}; valid: {', '.join(OBJECT_NAMES)}")
     if source is None:
         source = os.environ.get(EPISODES_ENV_VAR) or embedded_episodes_dir()
     directory = os.fspath(source)
