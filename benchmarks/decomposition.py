@@ -97,7 +97,12 @@ def main() -> None:
                 f"{len(prop.collision_geoms)} | {fresh:.2f} | {hit:.3f} |"
             )
         # The step cost by pieces: the first mesh as its hull, and capped at 8 and 32
-        # pieces (a low concavity threshold, so that CoACD reaches the cap).
+        # pieces (a low concavity threshold, so that CoACD reaches the cap). These
+        # decompositions go to the usual cache, so that a second run only times steps.
+        if user_cache is None:
+            del os.environ["GRAB_SUITE_CACHE"]
+        else:
+            os.environ["GRAB_SUITE_CACHE"] = user_cache
         path, scale = meshes[0]
         hull = trimesh.load(path, force="mesh").convex_hull
         hull.apply_scale(scale)
@@ -115,8 +120,6 @@ def main() -> None:
         }
         pieces = {cap: len(make().collision_geoms) for cap, make in makers.items()}
         timers = {cap: _stepper(make, args.steps) for cap, make in makers.items()}
-        if user_cache is not None:
-            os.environ["GRAB_SUITE_CACHE"] = user_cache
         # Round-robin repeats, so that any load on the machine falls on all alike.
         best = {(cap, kind): np.inf for cap in timers for kind in ("slip", "noslip")}
         for _ in range(args.repeats):
