@@ -153,7 +153,7 @@ def hand_object_normal_force(
     Reads the constraint forces as they are; call ``solve_constraint_forces``
     first after a dm_control step.
     """
-    objects = np.atleast_1d(np.asarray(object_geom_id))
+    objects = {int(g) for g in np.atleast_1d(object_geom_id)}  # set lookups in the loop
     total = 0.0
     wrench = np.zeros(6)
     contacts = physics.data.contact
