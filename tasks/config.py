@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from grab_suite import physics_defaults
-from grab_suite.observables import SlipDetectorConfig
+from grab_suite.observables import SlipDetectorConfig, TactileDetectorConfig, resolve_detector
 from grab_suite.observables import presets as obs_presets
 
 __all__ = [
@@ -93,7 +93,10 @@ class TaskConfig:
         from 2 to ``MAX_SLIP_HORIZON``.
       grasp_loss: The grasp-loss criterion that ends an episode.
       physics_params: Physics and contact parameters of the whole model.
-      slip_detector: Window and threshold of the zero-crossing slip detector.
+      slip_detector: The slip detector the slip prediction applies: a name
+        (``thesis``, the zero-crossing detector of thesis Sec. 3.9, or
+        ``tactile``, see ``grab_suite.observables.slip``), or a
+        ``SlipDetectorConfig`` / ``TactileDetectorConfig``; stored resolved.
     """
 
     reward: str = "constant"
@@ -103,7 +106,7 @@ class TaskConfig:
     slip_horizon: int = DEFAULT_SLIP_HORIZON
     grasp_loss: GraspLoss = GraspLoss()
     physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT
-    slip_detector: SlipDetectorConfig = SlipDetectorConfig()
+    slip_detector: str | SlipDetectorConfig | TactileDetectorConfig = SlipDetectorConfig()
 
     def __post_init__(self) -> None:
         if self.reward not in REWARDS:
@@ -114,7 +117,7 @@ class TaskConfig:
             )
         _check_type("physics_params", self.physics_params, physics_defaults.PhysicsParameters)
         _check_type("grasp_loss", self.grasp_loss, GraspLoss)
-        _check_type("slip_detector", self.slip_detector, SlipDetectorConfig)
+        object.__setattr__(self, "slip_detector", resolve_detector(self.slip_detector))
         obs_presets.resolve(self.observation_settings)  # ValueError naming the valid presets
         timestep = self.physics_params.timestep
         dt = self.control_timestep

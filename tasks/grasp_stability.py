@@ -41,6 +41,7 @@ dm_control reports it instead of raising ``PhysicsError``.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 from collections.abc import Iterator, Mapping, Sequence
 
@@ -65,10 +66,13 @@ from grab_suite.geometry import quat_to_mat
 from grab_suite.observables import presets as obs_presets
 from grab_suite.observables.contacts import (
     SegmentContacts,
+    SignalColumns,
     hand_object_normal_force,
+    sliding_speeds,
     solve_constraint_forces,
 )
-from grab_suite.observables.prediction import SlipPredictor
+from grab_suite.observables.prediction import SlipPredictor, time_to_loss, time_to_slip
+from grab_suite.observables.slip import Detector, resolve_detector
 from grab_suite.synthesis.stand_in import DEFAULT_GRIP_FRACTION
 
 __all__ = [
@@ -79,6 +83,8 @@ __all__ = [
     "GraspLoss",
     "GraspStability",
     "HandsBySubject",
+    "SlipOutlook",
+    "SubstepRecord",
     "TaskConfig",
     "hand_object_normal_force",
     "solve_constraint_forces",
@@ -129,6 +135,50 @@ def _relative_pose_of_ids(
     xpos, xmat = physics.data.xpos, physics.data.xmat
     rw = xmat[wrist_id].reshape(3, 3)
     return rw.T @ (xpos[obj_id] - xpos[wrist_id]), rw.T @ xmat[obj_id].reshape(3, 3)
+
+
+# Complete sensordata rows of the live past the slip detectors may read (a
+# detector needs at most its window, 50 ms for ``thesis``).
+_HISTORY_ROWS = 64
+
+
+@dataclasses.dataclass(frozen=True)
+class SlipOutlook:
+    """What the slip branch of one state predicts.
+
+    Attributes:
+      time_to_slip: (N,) normalised time to the first detected slip per
+        segment (1: none within the horizon).
+      time_to_loss: Normalised time to the grasp loss (the task's own
+        ``GraspLoss`` test applied to the branch), 1 if none.
+      rows: (H, nsensordata) the branch's sensor rows, row 0 the present.
+    """
+
+    time_to_slip: np.ndarray
+    time_to_loss: float
+    rows: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class SubstepRecord:
+    """One episode's physics steps, as ``GraspStability.record_substeps`` kept them.
+
+    Row t is the state t physics steps after the reset (row 0 the reset).
+
+    Attributes:
+      sensordata: (T, nsensordata) complete sensor rows (the contact sensors,
+        computed in the acceleration stage, taken at the same state as the
+        position sensors).
+      sliding_speed: (T, N) ground-truth sliding speed per segment (m/s,
+        ``contacts.sliding_speeds``).
+      columns: Where the slip signals are in a row.
+      timestep: Physics timestep (s).
+    """
+
+    sensordata: np.ndarray
+    sliding_speed: np.ndarray
+    columns: SignalColumns
+    timestep: float
 
 
 @dataclasses.dataclass(frozen=True)
@@ -268,6 +318,26 @@ class GraspStability(composer.Task):
         self._contacts = SegmentContacts(
             arena.mjcf_model, self._hand.contact_geoms, self._prop.body
         )
+        # The object's pose in the wrist frame, as sensors, so that the slip
+        # branch can apply the grasp-loss test to its rows.
+        self._pose_sensors = (
+            arena.mjcf_model.sensor.add(
+                "framepos",
+                name="object_pos_in_wrist",
+                objtype="xbody",
+                objname=self._prop.body,
+                reftype="xbody",
+                refname=self._hand.root_body,
+            ),
+            arena.mjcf_model.sensor.add(
+                "framequat",
+                name="object_quat_in_wrist",
+                objtype="xbody",
+                objname=self._prop.body,
+                reftype="xbody",
+                refname=self._hand.root_body,
+            ),
+        )
         physics_defaults.configure(arena.mjcf_model, physics_params)
         self.set_timesteps(
             control_timestep=config.control_timestep, physics_timestep=physics_params.timestep
@@ -276,13 +346,26 @@ class GraspStability(composer.Task):
         self._slip_horizon = config.slip_horizon
         self._slip_detector = config.slip_detector
         self._predictor: SlipPredictor | None = None
-        self._slip_cache: tuple[tuple | None, np.ndarray] = (None, np.ones(0))
+        self._outlook: tuple[tuple | None, dict] = (None, {})
+        settings = self._observation_settings
+        self._tracks_history = (
+            settings.slip_prediction.enabled or settings.loss_prediction.enabled
+        )
+        self._recording = False
+        self._history: collections.deque[np.ndarray] = collections.deque(maxlen=_HISTORY_ROWS)
+        self._pending_row = np.zeros(0)
+        self._acc_columns = np.zeros(0, dtype=bool)
+        self._columns: SignalColumns | None = None
+        self._pose_columns = (np.zeros(3, dtype=int), np.zeros(4, dtype=int))
+        self._initial_pose_reading = (np.zeros(3), np.array([1.0, 0, 0, 0]))
+        self._record: tuple[list[np.ndarray], list[np.ndarray]] = ([], [])
 
         self._initial_rel_pos = np.zeros(3)
         self._initial_rel_mat = np.eye(3)
         self._lost = False
         self._hand_geom_ids = np.zeros(0, dtype=int)
         self._object_geom_ids = np.zeros(0, dtype=int)
+        self._segment_geom_ids = np.zeros(0, dtype=int)
         # Indices in the compiled model, for direct mjData access each step.
         self._actuator_ids = np.zeros(0, dtype=int)
         self._wrist_body_id = -1
@@ -305,6 +388,13 @@ class GraspStability(composer.Task):
             # Normalised time to predicted slip per segment (1 = none within
             # the horizon), from a branch of the simulation.
             "slip_prediction": observable.Generic(self._slip_prediction),
+            # Beyond Table 3.3 (the full_plus preset): the tangential force of
+            # the segment's strongest object contact (N), and the normalised
+            # time to the grasp loss the same branch predicts.
+            "contact_tangential_force": observable.Generic(self._contact_tangential_forces),
+            "loss_prediction": observable.Generic(
+                lambda physics: np.array([self._slip_outlook(physics).time_to_loss])
+            ),
         }
         for obs in self._task_observables.values():
             obs.enabled = False
@@ -425,13 +515,29 @@ class GraspStability(composer.Task):
     def _contact_normal_forces(self, physics: mjcf.Physics) -> np.ndarray:
         return self._contacts.normal_forces(physics)
 
+    def _contact_tangential_forces(self, physics: mjcf.Physics) -> np.ndarray:
+        readings = self._contacts.readings(physics)
+        return np.where(readings[:, 0] > 0, np.hypot(readings[:, 2], readings[:, 3]), 0.0)
+
     def _slip_prediction(self, physics: mjcf.Physics) -> np.ndarray:
-        if self._predictor is None:
-            return np.ones(len(self._contacts))
-        # The prediction rolls the model forward H steps (tens of ms); it is a
+        return self._slip_outlook(physics).time_to_slip.copy()
+
+    def slip_outlook(self, physics: mjcf.Physics, detector: str | Detector | None = None) -> SlipOutlook:
+        """The slip branch of the current state, read by ``detector`` (default: the task's).
+
+        The branch is rolled out once per state and shared by every detector
+        and by the ``slip_prediction`` and ``loss_prediction`` observables.
+        """
+        return self._slip_outlook(physics, detector)
+
+    def _slip_outlook(self, physics: mjcf.Physics, detector: str | Detector | None = None) -> SlipOutlook:
+        detector = self._slip_detector if detector is None else resolve_detector(detector)
+        if self._predictor is None or self._columns is None:
+            return SlipOutlook(np.ones(len(self._contacts)), 1.0, np.zeros((0, 0)))
+        # The branch rolls the model forward H steps (tens of ms); it is a
         # function of the physics state and the wrist's remaining trajectory,
         # so it is made once per state (the observation of a reset is read
-        # more than once) and a copy is handed out.
+        # more than once).
         data = physics.data
         key = (
             float(data.time),
@@ -442,16 +548,74 @@ class GraspStability(composer.Task):
             data.mocap_pos.tobytes(),
             data.mocap_quat.tobytes(),
         )
-        if self._slip_cache[0] != key:
+        if self._outlook[0] != key:
             positions, quaternions = self._wrist.future(self._slip_horizon)
-            prediction = self._predictor.predict(
-                data.ptr,
-                np.array(data.ctrl),
-                positions[:, None, :],
-                quaternions[:, None, :],
+            rows = self._predictor.branch(
+                data.ptr, np.array(data.ctrl), positions[:, None, :], quaternions[:, None, :]
             )
-            self._slip_cache = (key, prediction)
-        return self._slip_cache[1].copy()
+            pos_adr, quat_adr = self._pose_columns
+            loss = time_to_loss(
+                rows[:, pos_adr],
+                rows[:, quat_adr],
+                *self._initial_pose_reading,
+                self._grasp_loss.max_displacement,
+                np.radians(self._grasp_loss.max_rotation_deg),
+            )
+            history = np.array(self._history) if self._history else None
+            self._outlook = (key, {"rows": rows, "loss": loss, "history": history})
+        cached = self._outlook[1]
+        name = ("slip", detector)
+        if name not in cached:
+            cached[name] = time_to_slip(cached["rows"], self._columns, detector, cached["history"])
+        return SlipOutlook(cached[name].copy(), cached["loss"], cached["rows"])
+
+    # -- Recording ------------------------------------------------------------
+
+    def record_substeps(self, enabled: bool = True) -> None:
+        """Keeps every physics step of the coming episodes (``substep_record``).
+
+        For validation: the slip signals and the ground-truth sliding speed at
+        every step. It costs a sensor copy and a contact scan per step.
+        """
+        self._recording = bool(enabled)
+
+    def substep_record(self) -> SubstepRecord:
+        """The current episode's physics steps so far (``record_substeps`` must be on)."""
+        if not self._recording or self._columns is None:
+            raise RuntimeError("call record_substeps() before the episode's reset")
+        rows, speeds = self._record
+        n = len(rows)  # the last state's row is complete at the next step
+        return SubstepRecord(
+            sensordata=np.array(rows).reshape(n, -1),
+            sliding_speed=np.array(speeds[:n]).reshape(n, len(self._contacts)),
+            columns=self._columns,
+            timestep=self._params.timestep,
+        )
+
+    def _start_history(self, physics: mjcf.Physics) -> None:
+        self._history.clear()
+        self._record = ([], [])
+        self._pending_row = np.array(physics.data.sensordata)
+        if self._recording:
+            self._record[1].append(self._sliding_speeds(physics))
+
+    def _sliding_speeds(self, physics: mjcf.Physics) -> np.ndarray:
+        return sliding_speeds(physics, self._segment_geom_ids, self._object_geom_ids)
+
+    def after_substep(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
+        if not (self._tracks_history or self._recording):
+            return
+        # After mj_step1 the position-stage sensors read the new state; the
+        # acceleration-stage ones (contacts) were computed in this step's
+        # mj_step2, at the previous state: together with the previous
+        # position-stage readings they make that state's complete row.
+        now = physics.data.sensordata
+        row = np.where(self._acc_columns, now, self._pending_row)
+        self._pending_row = np.array(now)
+        self._history.append(row)
+        if self._recording:
+            self._record[0].append(row)
+            self._record[1].append(self._sliding_speeds(physics))
 
     def _normal_force(self, physics: mjcf.Physics) -> float:
         # Solved once per physics state (keyed on time), then cached.
@@ -517,11 +681,15 @@ class GraspStability(composer.Task):
             self._wrist.weld_to(hand.root_body)
             self._hand = hand
             self._contacts.retarget(segment_geoms=hand.contact_geoms)
+            for sensor in self._pose_sensors:
+                sensor.refname = hand.root_body
         if prop is not self._prop:
             self._prop.detach()
             self._arena.add_free_entity(prop)
             self._prop = prop
             self._contacts.retarget(object_body=prop.body)
+            for sensor in self._pose_sensors:
+                sensor.objname = prop.body
         self._episode = episode
 
     @property
@@ -538,16 +706,23 @@ class GraspStability(composer.Task):
             [physics.bind(g).element_id for g in (self._hand.palm_geom, *self._hand.segment_geoms)]
         )
         self._object_geom_ids = np.array(physics.bind(self._prop.collision_geoms).element_id)
+        self._segment_geom_ids = np.array(physics.bind(self._hand.contact_geoms).element_id)
         self._actuator_ids = np.array(physics.bind(self._hand.actuators).element_id)
         self._wrist_body_id = int(physics.bind(self._hand.root_body).element_id)
         self._object_body_id = int(physics.bind(self._prop.body).element_id)
         self._wrist.after_compile(physics)
         self._force_cache = (float("nan"), 0.0)
+        model = physics.model.ptr
+        self._columns = self._contacts.signal_columns(physics)
+        stage = np.repeat(model.sensor_needstage, model.sensor_dim)
+        self._acc_columns = stage == mujoco.mjtStage.mjSTAGE_ACC
+        pos_sensor, quat_sensor = physics.bind(self._pose_sensors).element_id
+        self._pose_columns = (
+            model.sensor_adr[pos_sensor] + np.arange(3),
+            model.sensor_adr[quat_sensor] + np.arange(4),
+        )
         self._predictor = SlipPredictor(
-            physics.model.ptr,
-            self._contacts.distance_sensor_ids(physics),
-            horizon=self._slip_horizon,
-            config=self._slip_detector,
+            model, self._columns, horizon=self._slip_horizon, detector=self._slip_detector
         )
 
     def initialize_episode(
@@ -574,7 +749,13 @@ class GraspStability(composer.Task):
         self._lost = False
         self._diverged = False
         self._force_cache = (float("nan"), 0.0)  # the model may be the last episode's
-        self._slip_cache: tuple[tuple | None, np.ndarray] = (None, np.ones(0))
+        self._outlook = (None, {})
+        sensordata = physics.data.sensordata
+        self._initial_pose_reading = (
+            np.array(sensordata[self._pose_columns[0]]),
+            np.array(sensordata[self._pose_columns[1]]),
+        )
+        self._start_history(physics)
         self._warnings_at_reset = self._divergence_warnings(physics)
         self._force_sum = 0.0
         self._steps = 0

@@ -85,7 +85,7 @@ class MocapWrist:
 
     def future(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
         """The next ``steps`` target poses (held at the end of the trajectory)."""
-        index = np.minimum(self._index + 1 + np.arange(steps), len(self._positions) - 1)
+        index = np.minimum(self._index + np.arange(steps), len(self._positions) - 1)
         return self._positions[index], self._quaternions[index]
 
     def after_compile(self, physics: mjcf.Physics) -> None:

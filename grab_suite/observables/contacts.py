@@ -8,11 +8,23 @@ sensors follow the hand and object they are retargeted to. They measure
 against the object's body, so against every collision geom it holds: the
 convex pieces of a decomposed mesh count as one object (a finger on a mug's
 handle reads as a finger on its wall does).
+
+Each segment's body also has a ``framepos`` and a ``framequat`` sensor, so
+that a branch of the simulation (``mujoco.rollout``, which records
+``sensordata`` only) can express the contact position in the segment's frame:
+``SignalColumns`` reads the slip detectors' inputs (``SlipSignals``) from
+rows of ``sensordata``.
+
+The ground truth of slip, the sliding speed at each segment's contacts
+(``sliding_speeds``), is read from the constraint velocities; it is for
+validation, not an observation a hand could make.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+
+import dataclasses
 
 import mujoco
 import numpy as np
@@ -21,7 +33,10 @@ from dm_control import mjcf
 __all__ = [
     "DISTANCE_CUTOFF",
     "SegmentContacts",
+    "SignalColumns",
+    "SlipSignals",
     "hand_object_normal_force",
+    "sliding_speeds",
     "solve_constraint_forces",
 ]
 
@@ -67,6 +82,15 @@ class SegmentContacts:
             )
             for i, geom in enumerate(segment_geoms)
         ]
+        self._frame_sensors = [
+            (
+                sensors.add("framepos", name=f"segment_pos_{i}", objtype="xbody", objname=g.parent),
+                sensors.add(
+                    "framequat", name=f"segment_quat_{i}", objtype="xbody", objname=g.parent
+                ),
+            )
+            for i, g in enumerate(segment_geoms)
+        ]
         self._segment_geoms = list(segment_geoms)
 
     @property
@@ -92,8 +116,11 @@ class SegmentContacts:
                     f"the hand has {len(segment_geoms)} contact segments, the sensors {len(self)}"
                 )
             self._segment_geoms = list(segment_geoms)
-            for geom, c, d in zip(segment_geoms, self._contact_sensors, self._distance_sensors):
+            for geom, c, d, (fp, fq) in zip(
+                segment_geoms, self._contact_sensors, self._distance_sensors, self._frame_sensors
+            ):
                 c.geom1 = d.geom1 = geom
+                fp.objname = fq.objname = geom.parent
         if object_body is not None:
             for sensor in (*self._contact_sensors, *self._distance_sensors):
                 sensor.body2 = object_body
@@ -101,6 +128,28 @@ class SegmentContacts:
     def distance_sensor_ids(self, physics: mjcf.Physics) -> np.ndarray:
         """Indices of the distance sensors in the compiled model, shape ``[n_segments]``."""
         return np.array([physics.bind(s).element_id for s in self._distance_sensors])
+
+    def signal_columns(self, physics: mjcf.Physics) -> SignalColumns:
+        """Where the slip detectors' inputs lie in this compiled model's ``sensordata``."""
+        model = physics.model.ptr
+
+        def adr(elements) -> np.ndarray:
+            return np.array([model.sensor_adr[physics.bind(e).element_id] for e in elements])
+
+        geoms = physics.bind(self._segment_geoms).element_id
+        objects = np.flatnonzero(model.geom_bodyid == model.sensor_refid[
+            physics.bind(self._contact_sensors[0]).element_id
+        ])
+        friction = np.array(
+            [max(model.geom_friction[g, 0], model.geom_friction[objects, 0].max()) for g in geoms]
+        )
+        return SignalColumns(
+            distance=adr(self._distance_sensors),
+            contact=adr(self._contact_sensors),
+            segment_pos=adr(s for s, _ in self._frame_sensors),
+            segment_quat=adr(q for _, q in self._frame_sensors),
+            friction=friction,
+        )
 
     def readings(self, physics: mjcf.Physics) -> np.ndarray:
         """``[n_segments, 7]``: found, force (contact frame, normal first), position (world).
@@ -126,6 +175,109 @@ class SegmentContacts:
         """``[n_segments]`` normal force of each segment's strongest object contact (N)."""
         readings = self.readings(physics)
         return np.where(readings[:, 0] > 0, readings[:, 1], 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class SlipSignals:
+    """What a fingertip-like sensor reads, per segment and step (T steps, N segments).
+
+    Attributes:
+      distance: (T, N) signed segment-object distance (m), capped at the
+        sensor's cutoff: the zero-crossing detector's input.
+      normal_force: (T, N) normal force of the strongest object contact (N), 0
+        without contact.
+      friction_share: (T, N) its tangential force over mu times its normal
+        force: 1 on the edge of the sliding friction cone, 0 without contact.
+      position: (T, N, 3) its position in the segment's body frame (m), 0
+        without contact.
+      in_contact: (T, N) bool, a contact was found.
+    """
+
+    distance: np.ndarray
+    normal_force: np.ndarray
+    friction_share: np.ndarray
+    position: np.ndarray
+    in_contact: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.distance)
+
+
+@dataclasses.dataclass(frozen=True)
+class SignalColumns:
+    """``sensordata`` addresses of each segment's sensors in one compiled model.
+
+    ``friction`` is each segment's sliding friction coefficient against the
+    object (MuJoCo's default mixing: the larger of the two geoms').
+    """
+
+    distance: np.ndarray
+    contact: np.ndarray
+    segment_pos: np.ndarray
+    segment_quat: np.ndarray
+    friction: np.ndarray
+
+    def signals(self, sensordata: np.ndarray) -> SlipSignals:
+        """``SlipSignals`` from (T, nsensordata) rows of ``sensordata``."""
+        rows = np.atleast_2d(np.asarray(sensordata, dtype=float))
+        contact = rows[:, self.contact[:, None] + np.arange(_CONTACT_VALUES)]  # (T, N, 7)
+        found = contact[..., 0] > 0
+        normal = np.where(found, contact[..., 1], 0.0)
+        tangential = np.hypot(contact[..., 2], contact[..., 3])
+        share = np.where(found, tangential / (self.friction * np.maximum(normal, 1e-12)), 0.0)
+        xpos = rows[:, self.segment_pos[:, None] + np.arange(3)]
+        quat = rows[:, self.segment_quat[:, None] + np.arange(4)]
+        local = _rotate_inverse(quat, contact[..., 4:7] - xpos)
+        return SlipSignals(
+            distance=rows[:, self.distance],
+            normal_force=normal,
+            friction_share=share,
+            position=np.where(found[..., None], local, 0.0),
+            in_contact=found,
+        )
+
+
+def _rotate_inverse(quat: np.ndarray, vec: np.ndarray) -> np.ndarray:
+    """Rotates ``vec`` (..., 3) by the inverse of unit quaternions ``quat`` (..., 4; w, x, y, z)."""
+    w, u = quat[..., :1], -quat[..., 1:]
+    t = 2.0 * np.cross(u, vec)
+    return vec + w * t + np.cross(u, t)
+
+
+def sliding_speeds(
+    physics: mjcf.Physics, segment_geom_ids: np.ndarray, object_geom_ids: np.ndarray
+) -> np.ndarray:
+    """(N,) largest tangential relative speed (m/s) at each segment's object contacts.
+
+    The tangential rows of ``efc_vel`` of the contacts between segment i's geom
+    and the object's geoms (0 for a segment without such a contact): the
+    ground truth of slip. ``efc_vel`` is computed in the velocity stage, so
+    this reads the current state after a dm_control step (``mj_step1``).
+    """
+    segment_geom_ids = np.asarray(segment_geom_ids)
+    speeds = np.zeros(len(segment_geom_ids))
+    data = physics.data
+    ncon = data.ncon
+    if not ncon:
+        return speeds
+    contact = data.contact
+    geom = np.stack([contact.geom1[:ncon], contact.geom2[:ncon]], axis=1)
+    address = contact.efc_address[:ncon]
+    dims = contact.dim[:ncon]
+    on_object = np.isin(geom, object_geom_ids)
+    other = np.where(on_object[:, 1], geom[:, 0], geom[:, 1])
+    keep = (on_object[:, 0] ^ on_object[:, 1]) & (address >= 0) & (dims >= 3)
+    if not np.any(keep):
+        return speeds
+    segment = np.full(len(other), -1)
+    lookup = {int(g): i for i, g in enumerate(segment_geom_ids)}
+    for k in np.flatnonzero(keep):
+        segment[k] = lookup.get(int(other[k]), -1)
+    keep &= segment >= 0
+    rows = address[keep]
+    speed = np.hypot(data.efc_vel[rows + 1], data.efc_vel[rows + 2])
+    np.maximum.at(speeds, segment[keep], speed)
+    return speeds
 
 
 def solve_constraint_forces(physics: mjcf.Physics) -> None:

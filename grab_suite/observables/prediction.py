@@ -1,4 +1,4 @@
-"""Slip prediction by branching the simulation (thesis Sec. 3.9).
+"""Slip and grasp-loss prediction by branching the simulation (thesis Sec. 3.9).
 
 "Prediction of slip can be simply performed by saving the current simulation
 state, stepping the simulation forward in time until slip is detected, then
@@ -6,15 +6,21 @@ reverting to the original state." Here the branch never touches the live
 ``MjData``: the full integration state (``mjSTATE_FULLPHYSICS`` and
 ``qacc_warmstart``, without which a restart is not bit-exact) is snapshot and
 rolled out ``horizon`` steps with the current joint forces held and the
-mocap wrist continuing along its trajectory. The per-segment contact
-distances come back from MJCF ``distance`` sensors in ``sensordata``.
+mocap wrist continuing along its trajectory.
 
-The fast path is ``mujoco.rollout`` (C++, threaded); ``reference_distances``
-is the plain ``mj_step`` loop it is checked against, bit for bit.
+The branch records ``sensordata``: row k holds the sensors of the state k
+physics steps ahead (row 0 is the present; ``mujoco.rollout`` reads the
+sensors of each step's start). With the wrist poses the live loop will apply
+(``MocapWrist.future``) and the same joint forces, the branch is the live
+simulation's future bit for bit.
 
-Output: per segment, the normalised time to predicted slip in [0, 1]: the
-first step (over ``horizon``) at which the detector's sliding-window crossing
-frequency exceeds its threshold, or 1 if it never does within the horizon.
+A slip detector (``grab_suite.observables.slip``) reads the branch's rows
+after the live simulation's recent past (``history``, complete rows of the
+last physics steps), as if it kept running: the normalised time to predicted
+slip of a segment is the first flagged row over ``horizon``, 1 when none is.
+
+The fast path is ``mujoco.rollout`` (C++); ``reference_branch`` is the plain
+``mj_step`` loop it is checked against, bit for bit.
 """
 
 from __future__ import annotations
@@ -23,9 +29,10 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
-from grab_suite.observables.slip import SlipDetectorConfig
+from grab_suite.observables.contacts import SignalColumns
+from grab_suite.observables.slip import Detector, first_flag, resolve_detector
 
-__all__ = ["SlipPredictor", "time_to_slip"]
+__all__ = ["SlipPredictor", "time_to_loss", "time_to_slip"]
 
 _CONTROL_SPEC = (
     mujoco.mjtState.mjSTATE_CTRL
@@ -35,61 +42,80 @@ _CONTROL_SPEC = (
 _STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
 
-def time_to_slip(distances: np.ndarray, config: SlipDetectorConfig) -> np.ndarray:
-    """Normalised time to non-constant slip per segment.
+def time_to_slip(
+    rows: np.ndarray,
+    columns: SignalColumns,
+    detector: str | Detector,
+    history: np.ndarray | None = None,
+) -> np.ndarray:
+    """(N,) normalised time to the first detected slip per segment, 1 if none.
 
     Args:
-      distances: (H, N) contact distances over the branch (m).
-      config: Detector window and threshold.
-
-    Returns:
-      (N,) in [0, 1]: first step whose trailing window (the samples so far,
-      up to ``config.window_samples``) crosses zero faster than the
-      threshold, divided by H; 1 when none does.
+      rows: (H, nsensordata) branch rows, row 0 the present.
+      columns: Where the detector's inputs are in a row.
+      detector: A detector or its name.
+      history: (L, nsensordata) complete rows of the live past, oldest first;
+        only the last ``detector.history_samples`` are read.
     """
-    distances = np.asarray(distances, dtype=float)
-    horizon = distances.shape[0]
-    in_contact = distances < 0.0
-    flips = (in_contact[1:] != in_contact[:-1]).astype(int)  # (H-1, N)
-    cumulative = np.vstack(
-        [np.zeros((1, distances.shape[1]), dtype=int), np.cumsum(flips, axis=0)]
-    )  # crossings up to step t
-    window = config.window_samples
-    t = np.arange(horizon)
-    start = np.maximum(0, t - window + 1)
-    crossings = cumulative[t] - cumulative[start]
-    span = np.maximum(t - start, 1)[:, None] * config.timestep
-    slipping = crossings / span > config.frequency_threshold_hz
-    first = np.where(slipping.any(axis=0), slipping.argmax(axis=0), horizon)
-    return first / horizon
+    detector = resolve_detector(detector)
+    rows = np.atleast_2d(rows)
+    past = 0
+    if history is not None and detector.history_samples:
+        past = min(len(history), detector.history_samples)
+        if past:
+            rows = np.vstack([history[-past:], rows])
+    return first_flag(detector.flags(columns.signals(rows)), len(rows) - past)
+
+
+def time_to_loss(
+    relative_pos: np.ndarray,
+    relative_quat: np.ndarray,
+    initial_pos: np.ndarray,
+    initial_quat: np.ndarray,
+    max_displacement: float,
+    max_rotation_rad: float,
+) -> float:
+    """Normalised time to the first branch row where the grasp counts as lost, 1 if none.
+
+    Args:
+      relative_pos: (H, 3) the object's position in the wrist frame.
+      relative_quat: (H, 4) its orientation relative to the wrist (w, x, y, z).
+      initial_pos, initial_quat: The same at the episode's start.
+      max_displacement, max_rotation_rad: The grasp-loss thresholds
+        (``GraspLoss``): lost once the object moved or turned more.
+    """
+    relative_pos = np.atleast_2d(relative_pos)
+    displacement = np.linalg.norm(relative_pos - initial_pos, axis=1)
+    dot = np.abs(np.atleast_2d(relative_quat) @ np.asarray(initial_quat, dtype=float))
+    rotation = 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
+    lost = (displacement > max_displacement) | (rotation > max_rotation_rad)
+    return float(lost.argmax() / len(lost)) if lost.any() else 1.0
 
 
 class SlipPredictor:
     """Predicts per-segment slip over a horizon by rolling the model out.
 
     Args:
-      model: The compiled model (its ``distance`` sensors give the contact
-        distances).
-      sensor_ids: Ids of the N distance sensors, one per contact segment.
+      model: The compiled model.
+      columns: Where the segments' sensors are in its ``sensordata``.
       horizon: Steps to roll out (physics timesteps).
-      config: Detector window and threshold.
+      detector: The slip detector applied to the branch (or its name).
     """
 
     def __init__(
         self,
         model: mujoco.MjModel,
-        sensor_ids: np.ndarray,
+        columns: SignalColumns,
         *,
         horizon: int = 100,
-        config: SlipDetectorConfig = SlipDetectorConfig(),
+        detector: str | Detector = "thesis",
     ) -> None:
         if horizon < 2:
             raise ValueError(f"horizon must be at least 2 steps, got {horizon}")
         self._model = model
-        self._config = config
+        self._detector = resolve_detector(detector)
         self._horizon = horizon
-        self._sensor_ids = np.asarray(sensor_ids, dtype=int)
-        self._columns = model.sensor_adr[self._sensor_ids]
+        self._columns = columns
         self._scratch = mujoco.MjData(model)
         self._state = np.empty(mujoco.mj_stateSize(model, _STATE_SPEC))
         ncontrol = mujoco.mj_stateSize(model, _CONTROL_SPEC)
@@ -102,9 +128,18 @@ class SlipPredictor:
         return self._horizon
 
     @property
+    def detector(self) -> Detector:
+        return self._detector
+
+    @property
+    def columns(self) -> SignalColumns:
+        """Where the segments' sensors are in ``sensordata``."""
+        return self._columns
+
+    @property
     def sensor_ids(self) -> np.ndarray:
-        """Ids of the distance sensors read, one per segment."""
-        return self._sensor_ids.copy()
+        """``sensordata`` columns of the distance sensors, one per segment."""
+        return self._columns.distance.copy()
 
     def _controls(
         self, ctrl: np.ndarray, mocap_pos: np.ndarray, mocap_quat: np.ndarray
@@ -117,12 +152,12 @@ class SlipPredictor:
             [np.broadcast_to(np.asarray(ctrl, dtype=float), (h, nu)), mocap_pos, mocap_quat]
         )
 
-    def rollout_distances(
+    def branch(
         self, data: mujoco.MjData, ctrl: np.ndarray, mocap_pos: np.ndarray, mocap_quat: np.ndarray
     ) -> np.ndarray:
-        """Fast path: (H, N) distances from ``mujoco.rollout``; ``data`` is untouched.
+        """Fast path: (H, nsensordata) rows from ``mujoco.rollout``; ``data`` is untouched.
 
-        Args (keyword shapes): ctrl (nu,), held; mocap_pos [H] x nmocap x 3 and
+        Args (shapes): ctrl (nu,), held; mocap_pos [H] x nmocap x 3 and
         mocap_quat [H] x nmocap x 4, the mocap pose applied before each step.
         """
         mujoco.mj_getState(self._model, data, self._state, _STATE_SPEC)
@@ -137,9 +172,9 @@ class SlipPredictor:
             state=self._out_state,
             sensordata=self._out_sensors,
         )
-        return self._out_sensors[0][:, self._columns].copy()
+        return self._out_sensors[0].copy()
 
-    def reference_distances(
+    def reference_branch(
         self, data: mujoco.MjData, ctrl: np.ndarray, mocap_pos: np.ndarray, mocap_quat: np.ndarray
     ) -> np.ndarray:
         """Reference: the same branch with a Python loop of ``mj_step`` on a scratch copy."""
@@ -148,15 +183,33 @@ class SlipPredictor:
         mujoco.mj_setState(self._model, scratch, self._state, _STATE_SPEC)
         scratch.qacc_warmstart[:] = data.qacc_warmstart
         controls = self._controls(ctrl, mocap_pos, mocap_quat)
-        out = np.empty((self._horizon, len(self._columns)))
+        out = np.empty((self._horizon, self._model.nsensordata))
         for k in range(self._horizon):
             mujoco.mj_setState(self._model, scratch, controls[k], _CONTROL_SPEC)
             mujoco.mj_step(self._model, scratch)
-            out[k] = scratch.sensordata[self._columns]
+            out[k] = scratch.sensordata
         return out
 
-    def predict(
+    def rollout_distances(
         self, data: mujoco.MjData, ctrl: np.ndarray, mocap_pos: np.ndarray, mocap_quat: np.ndarray
     ) -> np.ndarray:
+        """(H, N) contact distances of the branch (row 0: the present)."""
+        return self.branch(data, ctrl, mocap_pos, mocap_quat)[:, self._columns.distance]
+
+    def reference_distances(
+        self, data: mujoco.MjData, ctrl: np.ndarray, mocap_pos: np.ndarray, mocap_quat: np.ndarray
+    ) -> np.ndarray:
+        """``rollout_distances`` by the reference loop."""
+        return self.reference_branch(data, ctrl, mocap_pos, mocap_quat)[:, self._columns.distance]
+
+    def predict(
+        self,
+        data: mujoco.MjData,
+        ctrl: np.ndarray,
+        mocap_pos: np.ndarray,
+        mocap_quat: np.ndarray,
+        history: np.ndarray | None = None,
+    ) -> np.ndarray:
         """(N,) normalised time to predicted slip per segment (1 = none within H)."""
-        return time_to_slip(self.rollout_distances(data, ctrl, mocap_pos, mocap_quat), self._config)
+        rows = self.branch(data, ctrl, mocap_pos, mocap_quat)
+        return time_to_slip(rows, self._columns, self._detector, history)

@@ -16,7 +16,19 @@ order of :func:`flatten`):
 | slip prediction          | slip_prediction                        | 15     |
 
 ``FULL`` enables all of them (161), ``NO_SLIP`` all but the slip prediction
-(146), ``PROPRIO_ONLY`` the hand's own signals (86). Each group's noise and
+(146), ``PROPRIO_ONLY`` the hand's own signals (86).
+
+Two groups beyond the thesis's follow them, off in those presets:
+
+| group                    | observable key                         | size   |
+|--------------------------|----------------------------------------|--------|
+| contact tangential force | contact_tangential_force               | 15     |
+| grasp-loss prediction    | loss_prediction                        | 1      |
+
+``FULL_PLUS`` enables all 11 groups (177): Table 3.3 in its order, then the
+tangential force a fingertip force sensor gives and the normalised time to
+the grasp loss the slip branch predicts. The ``stabilize_*_plus`` tasks use
+it, with the ``tactile`` slip detector. Each group's noise and
 delay are data too: an ``ObservableSpec`` with a corruptor (e.g. Gaussian
 noise) and a delay in control steps, turned into composer observable options
 by :func:`make_options`.
@@ -31,6 +43,7 @@ import numpy as np
 
 __all__ = [
     "FULL",
+    "FULL_PLUS",
     "KEYS",
     "NO_SLIP",
     "PRESETS",
@@ -72,6 +85,8 @@ class ObservationSettings(NamedTuple):
     contact_position: ObservableSpec
     contact_normal_force: ObservableSpec
     slip_prediction: ObservableSpec
+    contact_tangential_force: ObservableSpec = ObservableSpec(enabled=False)
+    loss_prediction: ObservableSpec = ObservableSpec(enabled=False)
 
 
 # Observable key and size of each group, in Table 3.3 order.
@@ -85,6 +100,8 @@ KEYS: Mapping[str, str] = {
     "contact_position": "contact_position",
     "contact_normal_force": "contact_normal_force",
     "slip_prediction": "slip_prediction",
+    "contact_tangential_force": "contact_tangential_force",
+    "loss_prediction": "loss_prediction",
 }
 SIZES: Mapping[str, int] = {
     "segment_lengths": 20,
@@ -96,18 +113,23 @@ SIZES: Mapping[str, int] = {
     "contact_position": 45,
     "contact_normal_force": 15,
     "slip_prediction": 15,
+    "contact_tangential_force": 15,
+    "loss_prediction": 1,
 }
 
 _ON = ObservableSpec(enabled=True)
 _OFF = ObservableSpec(enabled=False)
 
-FULL = ObservationSettings(*([_ON] * len(ObservationSettings._fields)))
+# Table 3.3's nine groups on; the two beyond it keep their defaults (off).
+FULL = ObservationSettings(*([_ON] * 9))
 NO_SLIP = FULL._replace(slip_prediction=_OFF)
+FULL_PLUS = FULL._replace(contact_tangential_force=_ON, loss_prediction=_ON)
 PROPRIO_ONLY = FULL._replace(contact_position=_OFF, contact_normal_force=_OFF, slip_prediction=_OFF)
 PRESETS: Mapping[str, ObservationSettings] = {
     "full": FULL,
     "no_slip": NO_SLIP,
     "proprio_only": PROPRIO_ONLY,
+    "full_plus": FULL_PLUS,
 }
 
 

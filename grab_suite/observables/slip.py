@@ -11,15 +11,66 @@ slip is a frequency above a threshold.
 A crossing is a change of contact state: in contact (distance < 0) to out of
 contact (distance >= 0), or back. Both directions count, so one loss and
 regain of contact is two crossings.
+
+Two detectors share one interface (``flags`` over a ``SlipSignals`` series,
+causal, one row per physics step; ``history_samples`` rows of the past they
+need), so that the live simulation and a branch of it are read alike:
+
+* ``thesis`` (``SlipDetectorConfig``): the crossing frequency over a 50 ms
+  window above 20 Hz, as the thesis describes it. Over 50 ms one crossing is
+  already 20.4 Hz, so in practice it flags any contact made or broken, and a
+  contact that slides without leaving the object makes no crossing at all.
+* ``tactile`` (``TactileDetectorConfig``): repeated crossings (a chattering
+  contact), or a contact that stays on the object while its position drifts
+  on the segment and its force sits on the edge of the friction cone: what a
+  fingertip tactile sensor (contact location and a 3-axis force) can see of
+  sliding. Its parameters were chosen on the train split against the ground
+  truth of ``grab_suite.analysis.slip_metrics`` (``grab-suite slip-validate
+  --split train --tune``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-__all__ = ["SlipDetector", "SlipDetectorConfig", "count_crossings", "crossing_frequency"]
+if TYPE_CHECKING:
+    from grab_suite.observables.contacts import SlipSignals
+
+__all__ = [
+    "DETECTORS",
+    "Detector",
+    "SlipDetector",
+    "SlipDetectorConfig",
+    "TactileDetectorConfig",
+    "count_crossings",
+    "crossing_frequency",
+    "first_flag",
+    "resolve_detector",
+]
+
+
+class Detector(Protocol):
+    """A slip detector: per-step flags from a series of sensor readings."""
+
+    name: str
+    timestep: float
+
+    @property
+    def history_samples(self) -> int:
+        """Past rows the flag of a step depends on, besides its own."""
+
+    def flags(self, signals: SlipSignals) -> np.ndarray:
+        """(T, N) bool, causal: row t depends on rows t - history_samples .. t."""
+
+
+def _crossings(distance: np.ndarray) -> np.ndarray:
+    """(T, N) cumulative contact-state changes up to each row (0 at the first)."""
+    in_contact = np.asarray(distance) < 0.0
+    flips = (in_contact[1:] != in_contact[:-1]).astype(int)
+    return np.vstack([np.zeros((1, in_contact.shape[1]), dtype=int), np.cumsum(flips, axis=0)])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +93,7 @@ class SlipDetectorConfig:
     window_s: float = 0.05
     frequency_threshold_hz: float = 20.0
     timestep: float = 0.001
+    name: str = dataclasses.field(default="thesis", init=False)
 
     def __post_init__(self) -> None:
         for name in ("window_s", "frequency_threshold_hz", "timestep"):
@@ -54,6 +106,125 @@ class SlipDetectorConfig:
     @property
     def window_samples(self) -> int:
         return max(2, round(self.window_s / self.timestep))
+
+    @property
+    def history_samples(self) -> int:
+        return self.window_samples - 1
+
+    def flags(self, signals: SlipSignals) -> np.ndarray:
+        """Crossing frequency over the trailing window (shorter at the series' start) > threshold."""
+        distance = np.asarray(signals.distance, dtype=float)
+        cumulative = _crossings(distance)
+        t = np.arange(len(distance))
+        start = np.maximum(0, t - self.window_samples + 1)
+        crossings = cumulative[t] - cumulative[start]
+        span = np.maximum(t - start, 1)[:, None] * self.timestep
+        return crossings / span > self.frequency_threshold_hz
+
+
+@dataclasses.dataclass(frozen=True)
+class TactileDetectorConfig:
+    """Parameters of the tactile slip detector (see the module docstring).
+
+    A step is flagged when either holds:
+
+    * chatter: at least ``min_crossings`` contact-state changes within the
+      last ``crossing_window_s``;
+    * sliding in contact: the segment touched the object ``drift_window_s``
+      ago and touches it now, its contact position moved on the segment
+      faster than ``drift_speed`` over that time, and its tangential force is
+      at least ``friction_share`` of mu times its normal force.
+
+    The defaults were chosen on the train split (80 episodes, every tenth,
+    under the constant-force baseline), by the best worst-of precision and
+    recall at 5 mm/s and +/-50 ms over a grid of min_crossings 3-4, drift
+    speed 0-8 mm/s over 3 ms and friction share 0.95-0.99: precision 0.74,
+    recall 0.74 there (the thesis detector: 0.62, 0.66).
+
+    Attributes:
+      crossing_window_s: Window of the chatter test (s).
+      min_crossings: Contact-state changes within it that flag slip.
+      drift_window_s: Span over which the contact position's drift is measured (s).
+      drift_speed: Drift speed on the segment above which a contact slides (m/s).
+      friction_share: Tangential over mu times normal force above which it slides.
+      timestep: Sampling period (s): the physics timestep.
+    """
+
+    crossing_window_s: float = 0.02
+    min_crossings: int = 3
+    drift_window_s: float = 0.003
+    drift_speed: float = 0.008
+    friction_share: float = 0.95
+    timestep: float = 0.001
+    name: str = dataclasses.field(default="tactile", init=False)
+
+    def __post_init__(self) -> None:
+        for name in ("crossing_window_s", "drift_window_s", "timestep"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"TactileDetectorConfig.{name} must be positive, got {value!r}")
+        for name in ("drift_speed", "friction_share"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"TactileDetectorConfig.{name} must be >= 0, got {value!r}")
+        if int(self.min_crossings) != self.min_crossings or self.min_crossings < 1:
+            raise ValueError(
+                f"TactileDetectorConfig.min_crossings must be a positive integer, "
+                f"got {self.min_crossings!r}"
+            )
+
+    def _samples(self, seconds: float) -> int:
+        return max(1, round(seconds / self.timestep))
+
+    @property
+    def history_samples(self) -> int:
+        return max(self._samples(self.crossing_window_s), self._samples(self.drift_window_s))
+
+    def flags(self, signals: SlipSignals) -> np.ndarray:
+        distance = np.asarray(signals.distance, dtype=float)
+        n = len(distance)
+        cumulative = _crossings(distance)
+        w = self._samples(self.crossing_window_s)
+        before = np.zeros_like(cumulative)  # crossings up to w rows back (0 before the start)
+        before[w:] = cumulative[: max(0, n - w)]
+        chatter = cumulative - before >= self.min_crossings
+        k = self._samples(self.drift_window_s)
+        sliding = np.zeros_like(chatter)
+        if n > k:
+            position, touching = signals.position, signals.in_contact
+            speed = np.linalg.norm(position[k:] - position[:-k], axis=-1) / (k * self.timestep)
+            sliding[k:] = (
+                touching[k:]
+                & touching[:-k]
+                & (speed > self.drift_speed)
+                & (signals.friction_share[k:] >= self.friction_share)
+            )
+        return chatter | sliding
+
+
+DETECTORS: dict[str, Detector] = {
+    "thesis": SlipDetectorConfig(),
+    "tactile": TactileDetectorConfig(),
+}
+
+
+def resolve_detector(detector: str | Detector) -> Detector:
+    """A detector by name (``DETECTORS``) or a detector config as given."""
+    if isinstance(detector, (SlipDetectorConfig, TactileDetectorConfig)):
+        return detector
+    try:
+        return DETECTORS[detector]
+    except (KeyError, TypeError):
+        raise ValueError(
+            f"unknown slip detector {detector!r}; valid: {', '.join(DETECTORS)}, or a "
+            "SlipDetectorConfig or TactileDetectorConfig"
+        ) from None
+
+
+def first_flag(flags: np.ndarray, horizon: int) -> np.ndarray:
+    """(N,) first flagged row among the last ``horizon`` rows, over ``horizon``; 1 if none."""
+    tail = np.asarray(flags, dtype=bool)[-horizon:]
+    return np.where(tail.any(axis=0), tail.argmax(axis=0), horizon) / horizon
 
 
 def count_crossings(distances: np.ndarray) -> np.ndarray:
