@@ -71,7 +71,12 @@ from grab_suite.observables.contacts import (
     sliding_speeds,
     solve_constraint_forces,
 )
-from grab_suite.observables.prediction import SlipPredictor, time_to_loss, time_to_slip
+from grab_suite.observables.prediction import (
+    SlipPredictor,
+    grasp_motion,
+    time_to_loss,
+    time_to_slip,
+)
 from grab_suite.observables.slip import Detector, resolve_detector
 from grab_suite.synthesis.stand_in import DEFAULT_GRIP_FRACTION
 
@@ -173,12 +178,19 @@ class SubstepRecord:
         ``contacts.sliding_speeds``).
       columns: Where the slip signals are in a row.
       timestep: Physics timestep (s).
+      displacement_m: (T,) the object's displacement relative to the wrist
+        since the reset (m), from the rows' pose sensors.
+      rotation_deg: (T,) its rotation relative to the wrist (deg).
+      lost: (T,) whether the task's ``GraspLoss`` test fails at the row.
     """
 
     sensordata: np.ndarray
     sliding_speed: np.ndarray
     columns: SignalColumns
     timestep: float
+    displacement_m: np.ndarray
+    rotation_deg: np.ndarray
+    lost: np.ndarray
 
 
 @dataclasses.dataclass(frozen=True)
@@ -348,9 +360,7 @@ class GraspStability(composer.Task):
         self._predictor: SlipPredictor | None = None
         self._outlook: tuple[tuple | None, dict] = (None, {})
         settings = self._observation_settings
-        self._tracks_history = (
-            settings.slip_prediction.enabled or settings.loss_prediction.enabled
-        )
+        self._tracks_history = settings.slip_prediction.enabled or settings.loss_prediction.enabled
         self._recording = False
         self._history: collections.deque[np.ndarray] = collections.deque(maxlen=_HISTORY_ROWS)
         self._pending_row = np.zeros(0)
@@ -522,7 +532,9 @@ class GraspStability(composer.Task):
     def _slip_prediction(self, physics: mjcf.Physics) -> np.ndarray:
         return self._slip_outlook(physics).time_to_slip.copy()
 
-    def slip_outlook(self, physics: mjcf.Physics, detector: str | Detector | None = None) -> SlipOutlook:
+    def slip_outlook(
+        self, physics: mjcf.Physics, detector: str | Detector | None = None
+    ) -> SlipOutlook:
         """The slip branch of the current state, read by ``detector`` (default: the task's).
 
         The branch is rolled out once per state and shared by every detector
@@ -530,7 +542,9 @@ class GraspStability(composer.Task):
         """
         return self._slip_outlook(physics, detector)
 
-    def _slip_outlook(self, physics: mjcf.Physics, detector: str | Detector | None = None) -> SlipOutlook:
+    def _slip_outlook(
+        self, physics: mjcf.Physics, detector: str | Detector | None = None
+    ) -> SlipOutlook:
         detector = self._slip_detector if detector is None else resolve_detector(detector)
         if self._predictor is None or self._columns is None:
             return SlipOutlook(np.ones(len(self._contacts)), 1.0, np.zeros((0, 0)))
@@ -585,11 +599,21 @@ class GraspStability(composer.Task):
             raise RuntimeError("call record_substeps() before the episode's reset")
         rows, speeds = self._record
         n = len(rows)  # the last state's row is complete at the next step
+        sensordata = np.array(rows).reshape(n, -1)
+        pos_adr, quat_adr = self._pose_columns
+        displacement, rotation = grasp_motion(
+            sensordata[:, pos_adr], sensordata[:, quat_adr], *self._initial_pose_reading
+        )
+        loss = self._grasp_loss
         return SubstepRecord(
-            sensordata=np.array(rows).reshape(n, -1),
+            sensordata=sensordata,
             sliding_speed=np.array(speeds[:n]).reshape(n, len(self._contacts)),
             columns=self._columns,
             timestep=self._params.timestep,
+            displacement_m=displacement,
+            rotation_deg=np.degrees(rotation),
+            lost=(displacement > loss.max_displacement)
+            | (np.degrees(rotation) > loss.max_rotation_deg),
         )
 
     def _start_history(self, physics: mjcf.Physics) -> None:

@@ -22,9 +22,8 @@ validation, not an observation a hand could make.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import dataclasses
+from collections.abc import Sequence
 
 import mujoco
 import numpy as np
@@ -137,9 +136,10 @@ class SegmentContacts:
             return np.array([model.sensor_adr[physics.bind(e).element_id] for e in elements])
 
         geoms = physics.bind(self._segment_geoms).element_id
-        objects = np.flatnonzero(model.geom_bodyid == model.sensor_refid[
-            physics.bind(self._contact_sensors[0]).element_id
-        ])
+        objects = np.flatnonzero(
+            model.geom_bodyid
+            == model.sensor_refid[physics.bind(self._contact_sensors[0]).element_id]
+        )
         friction = np.array(
             [max(model.geom_friction[g, 0], model.geom_friction[objects, 0].max()) for g in geoms]
         )

@@ -32,7 +32,7 @@ from mujoco import rollout
 from grab_suite.observables.contacts import SignalColumns
 from grab_suite.observables.slip import Detector, first_flag, resolve_detector
 
-__all__ = ["SlipPredictor", "time_to_loss", "time_to_slip"]
+__all__ = ["SlipPredictor", "grasp_motion", "time_to_loss", "time_to_slip"]
 
 _CONTROL_SPEC = (
     mujoco.mjtState.mjSTATE_CTRL
@@ -67,6 +67,25 @@ def time_to_slip(
     return first_flag(detector.flags(columns.signals(rows)), len(rows) - past)
 
 
+def grasp_motion(
+    relative_pos: np.ndarray,
+    relative_quat: np.ndarray,
+    initial_pos: np.ndarray,
+    initial_quat: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(H,) displacement (m) and rotation (rad) of the object relative to the wrist since the start.
+
+    Args:
+      relative_pos: (H, 3) the object's position in the wrist frame.
+      relative_quat: (H, 4) its orientation relative to the wrist (w, x, y, z).
+      initial_pos, initial_quat: The same at the episode's start.
+    """
+    relative_pos = np.atleast_2d(relative_pos)
+    displacement = np.linalg.norm(relative_pos - initial_pos, axis=1)
+    dot = np.abs(np.atleast_2d(relative_quat) @ np.asarray(initial_quat, dtype=float))
+    return displacement, 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
+
+
 def time_to_loss(
     relative_pos: np.ndarray,
     relative_quat: np.ndarray,
@@ -77,17 +96,10 @@ def time_to_loss(
 ) -> float:
     """Normalised time to the first branch row where the grasp counts as lost, 1 if none.
 
-    Args:
-      relative_pos: (H, 3) the object's position in the wrist frame.
-      relative_quat: (H, 4) its orientation relative to the wrist (w, x, y, z).
-      initial_pos, initial_quat: The same at the episode's start.
-      max_displacement, max_rotation_rad: The grasp-loss thresholds
-        (``GraspLoss``): lost once the object moved or turned more.
+    Args: those of ``grasp_motion``, and the grasp-loss thresholds
+    (``GraspLoss``): lost once the object moved or turned more.
     """
-    relative_pos = np.atleast_2d(relative_pos)
-    displacement = np.linalg.norm(relative_pos - initial_pos, axis=1)
-    dot = np.abs(np.atleast_2d(relative_quat) @ np.asarray(initial_quat, dtype=float))
-    rotation = 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
+    displacement, rotation = grasp_motion(relative_pos, relative_quat, initial_pos, initial_quat)
     lost = (displacement > max_displacement) | (rotation > max_rotation_rad)
     return float(lost.argmax() / len(lost)) if lost.any() else 1.0
 

@@ -112,7 +112,7 @@ class SlipDetectorConfig:
         return self.window_samples - 1
 
     def flags(self, signals: SlipSignals) -> np.ndarray:
-        """Crossing frequency over the trailing window (shorter at the series' start) > threshold."""
+        """Crossing frequency over the trailing window (shorter at the start) > threshold."""
         distance = np.asarray(signals.distance, dtype=float)
         cumulative = _crossings(distance)
         t = np.arange(len(distance))
