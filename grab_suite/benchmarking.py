@@ -6,7 +6,9 @@ start from the same state and apply the same constant joint forces; the raw
 loop leaves the mocap wrist where it is, ``env.step`` moves it every substep.
 ``noslip_cost`` compares raw ``mj_step`` on that model without and with the
 NoSlip solver as dm_control's composer arena and physics_defaults set it, in
-the same way.
+the same way. ``signal_cost`` compares the slip-aware step of the ``full``
+preset (thesis detector) with that of ``full_plus`` and the tactile detector
+(tangential forces, loss prediction), interleaved on the same episode.
 """
 
 from __future__ import annotations
@@ -24,9 +26,11 @@ from grab_suite import physics_defaults, suite
 __all__ = [
     "NoslipCost",
     "PredictionCost",
+    "SignalCost",
     "StepThroughput",
     "noslip_cost",
     "prediction_cost",
+    "signal_cost",
     "step_throughput",
 ]
 
@@ -270,3 +274,62 @@ def prediction_cost(horizon: int = 100, *, repeats: int = 5) -> PredictionCost:
         mujoco.mj_step(model, scratch, nstep=horizon)
         best_raw = min(best_raw, time.perf_counter() - t0)
     return PredictionCost(horizon, best_pred, best_ref, best_raw)
+
+
+@dataclasses.dataclass(frozen=True)
+class SignalCost:
+    """Env steps per second of a slip-aware task with two sets of slip signals.
+
+    ``base`` is the task as registered (``full`` preset, ``thesis`` detector);
+    ``plus`` adds ``task_kwargs`` (default: the ``full_plus`` preset with the
+    ``tactile`` detector) on the same episode and seed.
+    """
+
+    domain: str
+    task: str
+    plus_kwargs: dict
+    base_env_steps_per_s: float
+    plus_env_steps_per_s: float
+
+    @property
+    def ratio(self) -> float:
+        """Step time with the added signals over the base step time (1.0 = free)."""
+        return self.base_env_steps_per_s / self.plus_env_steps_per_s
+
+
+def signal_cost(
+    domain: str = "cube_medium",
+    task: str = "stabilize_constant",
+    *,
+    plus_kwargs: dict | None = None,
+    n_steps: int = 200,
+    repeats: int = 3,
+    seed: int = 0,
+) -> SignalCost:
+    """Times ``task`` as registered against it with ``plus_kwargs``, interleaved, best of each."""
+    if plus_kwargs is None:
+        plus_kwargs = {"observation_settings": "full_plus", "slip_detector": "tactile"}
+    envs = [
+        suite.load(
+            domain,
+            task,
+            task_kwargs={"random": seed, **extra},
+            environment_kwargs={"time_limit": float("inf")},
+        )
+        for extra in ({}, plus_kwargs)
+    ]
+    best = [np.inf, np.inf]
+    for _ in range(repeats):
+        for i, env in enumerate(envs):
+            env.reset()
+            action = np.asarray(env.task.initial_joint_forces, dtype=np.float64)
+            t0 = time.perf_counter()
+            steps = 0
+            while steps < n_steps:
+                steps += 1
+                if env.step(action).last():
+                    break
+            best[i] = min(best[i], (time.perf_counter() - t0) / steps)
+    for env in envs:
+        env.close()
+    return SignalCost(domain, task, dict(plus_kwargs), 1.0 / best[0], 1.0 / best[1])

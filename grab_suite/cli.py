@@ -79,7 +79,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from grab_suite.benchmarking import noslip_cost, prediction_cost, step_throughput
+    from grab_suite.benchmarking import (
+        noslip_cost,
+        prediction_cost,
+        signal_cost,
+        step_throughput,
+    )
 
     table = Table(title=f"env.step against raw mj_step on the same model ({args.domain})")
     for column in (
@@ -135,6 +140,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         f"slip prediction, horizon {p.horizon}: {1e3 * p.prediction_s:.2f} ms; "
         f"{p.horizon} raw mj_steps {1e3 * p.raw_steps_s:.2f} ms; ratio {p.ratio:.2f} "
         f"(Python mj_step reference: {1e3 * p.reference_loop_s:.2f} ms)"
+    )
+    c = signal_cost(args.domain, noslip.removesuffix("_noslip"), repeats=args.repeats)
+    print(
+        f"slip signals full_plus + tactile against full + thesis ({c.task}): "
+        f"{c.plus_env_steps_per_s:.0f}/{c.base_env_steps_per_s:.0f} env steps/s, "
+        f"step time ratio {c.ratio:.3f} (goal <= 1.10)"
     )
     return 0
 
@@ -314,6 +325,56 @@ def _cmd_slip_characterize(args: argparse.Namespace) -> int:
         )
     print(f"report: {os.path.join(args.out, 'slip_characterization.json')}")
     return 0
+
+
+def _cmd_slip_validate(args: argparse.Namespace) -> int:
+    import os
+
+    from grab_suite.analysis.slip_metrics import SlipTruth
+    from grab_suite.analysis.slip_validation import LossSettings, validate
+
+    truth = SlipTruth(
+        speed_threshold=args.speed_threshold * 1e-3,
+        onset_window_s=args.onset_window_ms * 1e-3,
+        onset_min_steps=args.onset_min_steps,
+        quiet_s=args.quiet_ms * 1e-3,
+        tolerance_s=args.tolerance_ms * 1e-3,
+    )
+    data = validate(
+        args.out,
+        source=args.episodes,
+        split=args.split,
+        truth=truth,
+        loss=LossSettings(warn_ms=args.warn_ms),
+        tune=args.tune,
+        json_path=args.json,
+        max_episodes=args.max_episodes,
+        workers=args.workers,
+    )
+    for name, d in data["detectors"].items():
+        print(
+            f"{name:8s} precision {_num(d['precision'])}  recall {_num(d['recall'])}  "
+            f"latency {_num(d['latency_ms_median'], 1)} ms  prediction accuracy "
+            f"{_num(d['prediction_accuracy'])}  onsets predicted {_num(d['onsets_predicted'])}"
+            f"  median lead {_num(d['lead_ms_median'], 1)} ms"
+        )
+    print(
+        f"losses {data['n_lost']} of {data['n_episodes']}; warned >= {args.warn_ms:g} ms ahead "
+        f"by the default signals: {_num(data['loss_warned_fraction'])}"
+    )
+    if args.tune:
+        best = data["tune"][0]
+        params = {k: v for k, v in best.items() if k not in ("precision", "recall", "worst")}
+        print(
+            f"best tactile grid point: {params} (precision {_num(best['precision'])}, "
+            f"recall {_num(best['recall'])})"
+        )
+    print(f"report: {os.path.join(args.out, 'report.md')}")
+    return 0
+
+
+def _num(value: float | None, digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
@@ -565,6 +626,34 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="reports/slip", help="output folder")
     p.add_argument("--quick", action="store_true", help="reduced sweep, 1 s runs")
     p.set_defaults(fn=_cmd_slip_characterize)
+
+    p = sub.add_parser(
+        "slip-validate",
+        help="slip detectors and predictors against the simulator's ground truth "
+        "(baseline replays): scores, loss warnings, report, figures",
+    )
+    p.add_argument("--episodes", default=None, help="episode folder (default: embedded set)")
+    p.add_argument("--split", default="test", choices=("all", "train", "test"))
+    p.add_argument("--out", default="reports/slip_validation", help="output folder")
+    p.add_argument("--json", default=None, help="also write the summary JSON here")
+    p.add_argument(
+        "--speed-threshold", type=float, default=5.0, help="sliding speed that is slip (mm/s)"
+    )
+    p.add_argument("--onset-window-ms", type=float, default=10.0)
+    p.add_argument(
+        "--onset-min-steps", type=_positive, default=3, help="sliding steps an onset window needs"
+    )
+    p.add_argument("--quiet-ms", type=float, default=50.0, help="quiet before an onset (ms)")
+    p.add_argument("--tolerance-ms", type=float, default=50.0, help="detector tolerance (ms)")
+    p.add_argument("--warn-ms", type=float, default=50.0, help="lead a loss warning needs (ms)")
+    p.add_argument(
+        "--tune",
+        action="store_true",
+        help="also score a grid of tactile detector parameters (use on train, never test)",
+    )
+    p.add_argument("--max-episodes", type=_positive, default=None)
+    p.add_argument("--workers", type=_positive, default=1)
+    p.set_defaults(fn=_cmd_slip_validate)
 
     p = sub.add_parser("bench", help="env.step versus raw mj_step throughput, as a ratio")
     p.add_argument("--domain", default="cube_medium")

@@ -7,8 +7,11 @@ On the embedded synthetic episodes it runs, in order:
    replayed along its wrist trajectory with its initial joint forces held, at
    the thesis's 20% overgrip and at harder squeezes (the constant-force
    Pareto curve);
-3. a short training run of the ``improved`` PPO config with slip inputs;
-4. one evaluation, on the held-out test split, of that run, of the
+3. the slip signal's validation against the simulator's ground truth on the
+   test split (``grab-suite slip-validate``): the detectors' precision and
+   recall, the predictors' accuracy and lead, and the loss warnings;
+4. a short training run of the ``improved`` PPO config with slip inputs;
+5. one evaluation, on the held-out test split, of that run, of the
    pretrained policy (when the package ships one) and of the slip reflex
    against the baseline: every controller on the same episodes, with one
    constant-force sweep for all of them.
@@ -38,6 +41,7 @@ SHORT_RUN_NAME = "short improved run"
 PRETRAINED_NAME = "pretrained policy"
 REFLEX_NAME = "slip reflex"
 EVALUATION = "evaluation"
+SLIP_VALIDATION = "slip_validation"
 SHORT_RUN = {"batch_size": 2048, "num_envs": 8, "num_minibatches": 16, "checkpoint_every": 2}
 
 
@@ -71,6 +75,7 @@ def run_experiment(
     from grab_suite.agents.reflex import SlipReflex
     from grab_suite.analysis.baseline import run_baseline, write_baseline_report
     from grab_suite.analysis.slip_characterization import characterize
+    from grab_suite.analysis.slip_validation import validate
     from grab_suite.evaluation import evaluate_controllers, write_evaluation_report
     from grab_suite.runs import RunSpec, pretrained_run, run_controller, train_run
 
@@ -80,6 +85,13 @@ def run_experiment(
         overgrips=overgrips, max_episodes=max_episodes, workers=workers, progress=progress
     )
     write_baseline_report(records, os.path.join(out_dir, "baseline"))
+    slip_signal = validate(
+        os.path.join(out_dir, SLIP_VALIDATION),
+        split="test",
+        max_episodes=max_episodes,
+        workers=workers,
+        progress=progress,
+    )
     controllers: dict[str, Any] = {}
     run = None
     if train_batches > 0:
@@ -128,6 +140,7 @@ def run_experiment(
         "- [baseline report](baseline/report.md)",
         "- slip characterisation: [report](slip/report.md), `slip/slip_characterization.json`"
         " and figures in `slip/`",
+        f"- [slip signal against ground truth]({SLIP_VALIDATION}/report.md)",
         f"- [evaluation of the controllers]({EVALUATION}/report.md)",
     ]
     lines += ["", "## Test split against the constant-force baseline", ""]
@@ -144,9 +157,38 @@ def run_experiment(
         lines.append(
             f"| {key} | {value['analytic_threshold_N']:.4f} | {value['detected_threshold_N']:.4f} |"
         )
-    lines.append("")
+    lines += ["", *_slip_signal_lines(slip_signal), ""]
     fileio.write_text(os.path.join(out_dir, "report.md"), "\n".join(lines))
     return out_dir
+
+
+def _slip_signal_lines(data: dict[str, Any]) -> list[str]:
+    """The report's slip-signal table: each detector at the study's thresholds."""
+
+    def cell(value: float | None, digits: int = 3) -> str:
+        return "-" if value is None else f"{value:.{digits}f}"
+
+    lines = [
+        "## Slip signal against ground truth (test split, constant forces)",
+        "",
+        f"{data['n_episodes']} episodes, {data['n_lost']} lost; slip is sliding faster than "
+        f"{data['truth']['speed_threshold'] * 1e3:g} mm/s, scored within "
+        f"±{data['truth']['tolerance_s'] * 1e3:g} ms. Default detector: "
+        f"`{data['default_detector']}`; losses warned ≥ "
+        f"{data['loss_settings']['warn_ms']:g} ms ahead by the default signals: "
+        f"{cell(data['loss_warned_fraction'])}.",
+        "",
+        "| detector | precision | recall | latency (ms) | prediction accuracy "
+        "| onsets predicted | median lead (ms) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, d in data["detectors"].items():
+        lines.append(
+            f"| `{name}` | {cell(d['precision'])} | {cell(d['recall'])} "
+            f"| {cell(d['latency_ms_median'], 1)} | {cell(d['prediction_accuracy'])} "
+            f"| {cell(d['onsets_predicted'])} | {cell(d['lead_ms_median'], 1)} |"
+        )
+    return lines
 
 
 SUMMARY_COLUMNS = (

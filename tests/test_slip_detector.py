@@ -368,3 +368,8 @@ def test_first_flag():
     np.testing.assert_allclose(first_flag(flags, 10), [0.7, 0.2, 0.6, 0.9])
     np.testing.assert_allclose(first_flag(np.zeros((5, 2), dtype=bool), 5), [1.0, 1.0])
     np.testing.assert_allclose(first_flag([[1, 1], [0, 1]], 1), [1.0, 0.0])  # the last row only
+
+
+def test_first_flag_needs_a_horizon():
+    with pytest.raises(ValueError, match="horizon"):
+        first_flag(np.zeros((5, 2), dtype=bool), 0)

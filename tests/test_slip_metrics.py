@@ -385,3 +385,22 @@ def test_prediction_rejects_non_2d_predictions():
         prediction_scores([(steps, tau[:, 0], speed, in_contact)], horizon=10)
     with pytest.raises(ValueError, match=r"\(T, N\) series"):
         prediction_scores([(steps, tau, speed[:, 0], in_contact)], horizon=10)
+
+
+def test_spike_before_a_slip_does_not_hide_it():
+    """A lone spike 20 ms before a slip merges into its run but is not its onset."""
+    truth = SlipTruth()
+    speed = np.zeros((200, 1))
+    speed[20, 0] = 0.01
+    speed[40:80, 0] = 0.01
+    assert truth.events(speed) == [[(40, 79)]]
+    slip = truth.slip_steps(speed)
+    assert not slip[20, 0] and slip[40:80, 0].all() and slip.sum() == 40
+
+
+def test_prediction_shapes_are_checked():
+    speed = np.zeros((50, 2))
+    with pytest.raises(ValueError, match="predictions"):
+        prediction_scores([(np.arange(0, 50, 10), np.ones((4, 2)), speed, speed > 0)], 10)
+    with pytest.raises(ValueError, match="contact"):
+        prediction_scores([(np.arange(0, 50, 10), np.ones((5, 2)), speed, np.ones((50, 3)))], 10)

@@ -12,10 +12,12 @@ Ground truth (``SlipTruth``):
 * A step **slides** when that speed exceeds ``speed_threshold`` (5 mm/s: ten
   times the 0.1-0.5 mm/s creep of held grasps under MuJoCo's soft contacts).
 * A **slip event** is a run of sliding steps, merged across gaps shorter than
-  ``quiet_s`` (50 ms), whose first ``onset_window_s`` (10 ms) holds at least
-  ``onset_min_steps`` (3) sliding steps: a single 1 ms spike is not slip. Its
-  **onset** is its first sliding step, which therefore follows at least
-  ``quiet_s`` without sliding. Slip steps are the sliding steps of slip events.
+  ``quiet_s`` (50 ms), in which some ``onset_window_s`` (10 ms) window holds
+  at least ``onset_min_steps`` (3) sliding steps: a single 1 ms spike is not
+  slip. Its **onset** is the first sliding step whose window does (spikes
+  before it in the run are not slip), so it follows at least ``quiet_s``
+  without slip. Slip steps are the sliding steps of slip events from the
+  onset on.
 
 Detector scores (``detector_scores``), per segment, with a tolerance of
 ``tolerance_s`` (50 ms):
@@ -102,8 +104,11 @@ class SlipTruth:
             if len(steps):
                 breaks = np.flatnonzero(np.diff(steps) > quiet) + 1
                 for run in np.split(steps, breaks):
-                    if np.count_nonzero(run < run[0] + window) >= self.onset_min_steps:
-                        found.append((int(run[0]), int(run[-1])))
+                    # sliding steps in [s, s + window) for each sliding step s of the run
+                    held = np.searchsorted(run, run + window) - np.arange(len(run))
+                    start = np.flatnonzero(held >= self.onset_min_steps)
+                    if len(start):
+                        found.append((int(run[start[0]]), int(run[-1])))
             events.append(found)
         return events
 
@@ -215,6 +220,12 @@ def prediction_scores(
     for steps, tau, speed, in_contact in episodes:
         steps = np.asarray(steps, dtype=int)
         tau = _as_series(tau)
+        speed, in_contact = _as_series(speed), _as_series(in_contact)
+        if tau.shape != (len(steps), speed.shape[1]) or in_contact.shape != speed.shape:
+            raise ValueError(
+                f"predictions {tau.shape} must be (len(steps) = {len(steps)}, N) and contact "
+                f"{in_contact.shape} must match speeds {speed.shape}"
+            )
         slip_steps = truth.slip_steps(speed)
         length = len(slip_steps)
         # slip (contact) within [c, c + H): cumulative sums over the steps

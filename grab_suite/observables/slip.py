@@ -223,6 +223,8 @@ def resolve_detector(detector: str | Detector) -> Detector:
 
 def first_flag(flags: np.ndarray, horizon: int) -> np.ndarray:
     """(N,) first flagged row among the last ``horizon`` rows, over ``horizon``; 1 if none."""
+    if horizon < 1:
+        raise ValueError(f"horizon must be at least 1 row, got {horizon}")
     tail = np.asarray(flags, dtype=bool)[-horizon:]
     return np.where(tail.any(axis=0), tail.argmax(axis=0), horizon) / horizon
 
