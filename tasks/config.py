@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from grab_suite import physics_defaults
-from grab_suite.observables import SlipDetectorConfig, TactileDetectorConfig, resolve_detector
+from grab_suite.observables import Detector, SlipDetectorConfig, resolve_detector
 from grab_suite.observables import presets as obs_presets
 
 __all__ = [
@@ -93,10 +93,11 @@ class TaskConfig:
         from 2 to ``MAX_SLIP_HORIZON``.
       grasp_loss: The grasp-loss criterion that ends an episode.
       physics_params: Physics and contact parameters of the whole model.
-      slip_detector: The slip detector the slip prediction applies: a name
-        (``thesis``, the zero-crossing detector of thesis Sec. 3.9, or
-        ``tactile``, see ``grab_suite.observables.slip``), or a
-        ``SlipDetectorConfig`` / ``TactileDetectorConfig``; stored resolved.
+      slip_detector: The slip detector the slip prediction applies to its
+        branch: a name (``thesis``, the zero-crossing detector of thesis Sec.
+        3.9; ``tactile``; ``slip_velocity``; see
+        ``grab_suite.observables.slip``), or a detector object (e.g. a
+        ``TactileDetectorConfig`` with other parameters); stored resolved.
     """
 
     reward: str = "constant"
@@ -106,7 +107,7 @@ class TaskConfig:
     slip_horizon: int = DEFAULT_SLIP_HORIZON
     grasp_loss: GraspLoss = GraspLoss()
     physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT
-    slip_detector: str | SlipDetectorConfig | TactileDetectorConfig = SlipDetectorConfig()
+    slip_detector: str | Detector = SlipDetectorConfig()
 
     def __post_init__(self) -> None:
         if self.reward not in REWARDS:

@@ -14,6 +14,7 @@ from grab_suite.observables import (
     DETECTORS,
     SlipDetector,
     SlipDetectorConfig,
+    SlipVelocityDetectorConfig,
     TactileDetectorConfig,
     count_crossings,
     crossing_frequency,
@@ -74,8 +75,8 @@ def test_missing_contacts_and_bad_input():
 IN, OUT = -1e-4, 1e-5  # distances in and out of contact (m)
 
 
-def make_signals(contact, position=None, friction_share=None):
-    """``SlipSignals`` from a (T, N) contact pattern; no drift and no friction by default."""
+def make_signals(contact, position=None, friction_share=None, slip_speed=None):
+    """``SlipSignals`` from a (T, N) contact pattern; no drift, friction or slip by default."""
     contact = np.asarray(contact, dtype=bool)
     if contact.ndim == 1:
         contact = contact[:, None]
@@ -84,12 +85,16 @@ def make_signals(contact, position=None, friction_share=None):
     if friction_share is None:
         friction_share = np.zeros(contact.shape)
     friction_share = np.broadcast_to(np.asarray(friction_share, dtype=float), contact.shape)
+    if slip_speed is None:
+        slip_speed = np.zeros(contact.shape)
+    slip_speed = np.broadcast_to(np.asarray(slip_speed, dtype=float), contact.shape)
     return SlipSignals(
         distance=np.where(contact, IN, OUT),
         normal_force=np.where(contact, 1.0, 0.0),
         friction_share=np.where(contact, friction_share, 0.0),
         position=np.where(contact[..., None], position, 0.0),
         in_contact=contact,
+        slip_speed=np.where(contact, slip_speed, 0.0),
     )
 
 
@@ -117,16 +122,17 @@ def random_signals(length, n, seed):
     rng = np.random.default_rng(seed)
     contact = np.cumsum(rng.random((length, n)) < 0.08, axis=0) % 2 == 0
     position = np.cumsum(rng.normal(0.0, 2e-5, (length, n, 3)), axis=0)
-    return make_signals(contact, position, rng.uniform(0.9, 1.0, (length, n)))
+    speed = np.abs(rng.normal(0.0, 0.006, (length, n)))
+    return make_signals(contact, position, rng.uniform(0.9, 1.0, (length, n)), speed)
 
 
 def rows_of(signals, rows):
     return SlipSignals(**{field: getattr(signals, field)[rows] for field in FIELDS})
 
 
-FIELDS = ("distance", "normal_force", "friction_share", "position", "in_contact")
-BOTH = [SlipDetectorConfig(), TactileDetectorConfig()]
-BOTH_IDS = ["thesis", "tactile"]
+FIELDS = ("distance", "normal_force", "friction_share", "position", "in_contact", "slip_speed")
+BOTH = [SlipDetectorConfig(), TactileDetectorConfig(), SlipVelocityDetectorConfig()]
+BOTH_IDS = ["thesis", "tactile", "slip_velocity"]
 
 
 def test_history_samples():
@@ -238,6 +244,10 @@ def test_short_series(detector, length):
     assert flags.shape == (length, 2)
     if isinstance(detector, SlipDetectorConfig) or length < 4:
         assert not flags.any()
+    elif isinstance(detector, SlipVelocityDetectorConfig):
+        assert not flags.any()  # drift is not slip velocity: none given
+        fast = make_signals(np.ones((length, 2), dtype=bool), slip_speed=1.0)
+        assert flagged_rows(detector.flags(fast)) == [2, 3]  # from the third fast step
     else:  # a 1 m/s drift over the 3 ms before row 3
         assert flagged_rows(flags) == [3]
 
@@ -264,8 +274,13 @@ def test_flags_are_causal(detector):
 
 @pytest.mark.parametrize(
     "detector",
-    [*BOTH, SlipDetectorConfig(window_s=0.01), TactileDetectorConfig(drift_window_s=0.025)],
-    ids=[*BOTH_IDS, "thesis-10ms", "tactile-25ms-drift"],
+    [
+        *BOTH,
+        SlipDetectorConfig(window_s=0.01),
+        TactileDetectorConfig(drift_window_s=0.025),
+        SlipVelocityDetectorConfig(window_s=0.02, min_steps=5),
+    ],
+    ids=[*BOTH_IDS, "thesis-10ms", "tactile-25ms-drift", "velocity-20ms"],
 )
 def test_history_is_enough(detector):
     # The live task feeds the detector history_samples rows of the past before new rows.
@@ -337,9 +352,10 @@ def test_thesis_config_validation():
 
 
 def test_detectors_registry():
-    assert list(DETECTORS) == ["thesis", "tactile"]
+    assert list(DETECTORS) == ["thesis", "tactile", "slip_velocity"]
     assert DETECTORS["thesis"] == SlipDetectorConfig()
     assert DETECTORS["tactile"] == TactileDetectorConfig()
+    assert DETECTORS["slip_velocity"] == SlipVelocityDetectorConfig()
     for name, detector in DETECTORS.items():
         assert detector.name == name
         assert detector.timestep == 0.001
@@ -352,10 +368,55 @@ def test_resolve_detector():
     assert resolve_detector(custom) is custom
     thesis = SlipDetectorConfig(window_s=0.02)
     assert resolve_detector(thesis) is thesis
-    for bad in ("Thesis", "", None, ["thesis"]):
+    for bad in ("Thesis", "", None, ["thesis"], 3):
         with pytest.raises(ValueError, match="unknown slip detector") as error:
             resolve_detector(bad)
-        assert "thesis, tactile" in str(error.value)
+        assert "thesis, tactile, slip_velocity" in str(error.value)
+
+    class Always:
+        """A user's own detector: anything with the Detector interface."""
+
+        name = "always"
+        timestep = 0.001
+        history_samples = 0
+
+        def flags(self, signals):
+            return np.ones(signals.distance.shape, dtype=bool)
+
+    mine = Always()
+    assert resolve_detector(mine) is mine
+
+
+def test_slip_velocity_detector_counts_fast_steps_in_its_window():
+    detector = SlipVelocityDetectorConfig()  # 3 of 10 ms above 5 mm/s
+    assert detector.history_samples == 9
+    speed = np.zeros((100, 1))
+    speed[[20, 24, 29], 0] = 0.006  # 3 fast steps within 10 ms: flagged at the third
+    speed[[60, 65, 70], 0] = 0.006  # 60 and 70 are 11 ms apart: never 3 in one window
+    speed[80:90, 0] = 0.005  # at the threshold: not above it
+    assert flagged_rows(detector.flags(make_signals(np.ones(100, bool), slip_speed=speed))) == [29]
+    # out of contact a step is never flagged, whatever its speed
+    contact = np.arange(100) < 29
+    assert not detector.flags(make_signals(contact, slip_speed=speed)).any()
+    two = SlipVelocityDetectorConfig(min_steps=2)
+    rows = flagged_rows(two.flags(make_signals(np.ones(100, bool), slip_speed=speed)))
+    assert rows == [24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 65, 66, 67, 68, 69, 70, 71, 72, 73, 74]
+    # thesis and tactile detectors do not read the slip velocity
+    assert (
+        not TactileDetectorConfig().flags(make_signals(np.ones(100, bool), slip_speed=speed)).any()
+    )
+
+
+def test_slip_velocity_config_errors():
+    for bad in (
+        {"speed_threshold": 0.0},
+        {"window_s": float("nan")},
+        {"min_steps": 11},
+        {"min_steps": 0},
+        {"min_steps": 2.5},
+    ):
+        with pytest.raises(ValueError, match="SlipVelocityDetectorConfig"):
+            SlipVelocityDetectorConfig(**bad)
 
 
 def test_first_flag():

@@ -74,12 +74,22 @@ def test_prediction_leaves_the_live_simulation_untouched(scene):
 
 
 def _columns(n):
-    """Columns of a made-up row layout: n distances, then n contact sensors (7 values),
-    n segment positions and n segment quaternions; friction 1."""
-    contact = n + 7 * np.arange(n)
-    pos = n + 7 * n + 3 * np.arange(n)
-    quat = n + 10 * n + 4 * np.arange(n)
-    return SignalColumns(np.arange(n), contact, pos, quat, np.ones(n)), n + 14 * n
+    """Columns of a made-up row layout: n distances, n contact sensors (10 values), the
+    segments' positions, quaternions, linear and angular velocities, then the object's
+    position, linear and angular velocity; friction 1."""
+    contact = n + 10 * np.arange(n)
+    start = 11 * n
+    pos, quat, linvel, angvel = (
+        start + 3 * np.arange(n),
+        start + 3 * n + 4 * np.arange(n),
+        start + 7 * n + 3 * np.arange(n),
+        start + 10 * n + 3 * np.arange(n),
+    )
+    obj = start + 13 * n
+    columns = SignalColumns(
+        np.arange(n), contact, pos, quat, np.ones(n), linvel, angvel, obj, obj + 3, obj + 6
+    )
+    return columns, obj + 9
 
 
 def test_time_to_slip_from_constructed_distances():

@@ -18,6 +18,7 @@ from grab_suite.analysis.slip_metrics import SlipTruth
 from grab_suite.observables.contacts import sliding_speeds
 
 N_EPISODES = 3
+NAMES = ("thesis", "tactile", "slip_velocity")
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +29,7 @@ def traces():
 def _point_velocity(model, data, body, point):
     res = np.zeros(6)
     mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, body, res, 0)
-    return res[3:] + np.cross(res[:3], point - data.xpos[body])
+    return res[3:] + np.cross(res[:3], point - data.xipos[body])  # mjOBJ_BODY: the inertial frame
 
 
 def test_sliding_speed_is_the_tangential_relative_velocity_at_the_contact():
@@ -38,7 +39,7 @@ def test_sliding_speed_is_the_tangential_relative_velocity_at_the_contact():
     segments = np.array(physics.bind(task.hand.contact_geoms).element_id)
     objects = np.array(physics.bind(task.prop.collision_geoms).element_id)
     model, data = physics.model.ptr, physics.data.ptr
-    checked = 0
+    checked = singles = 0
     for _ in range(10):
         env.step(task.initial_joint_forces)
         speeds = sliding_speeds(physics, segments, objects)
@@ -59,7 +60,19 @@ def test_sliding_speed_is_the_tangential_relative_velocity_at_the_contact():
             expected[s] = max(expected[s], float(np.hypot(*tangential)))
             checked += 1
         np.testing.assert_allclose(speeds, expected, rtol=1e-9, atol=1e-12)
-    assert checked > 0
+        # The sensors' slip velocity is the same quantity at the one contact they
+        # report: equal where a segment has one contact, never above the largest.
+        mujoco.mj_forward(model, data)  # contact sensors of this state
+        signals = task.slip_predictor.columns.signals(np.array(data.sensordata))
+        geoms = np.concatenate([data.contact.geom1[: data.ncon], data.contact.geom2[: data.ncon]])
+        single = np.array([np.count_nonzero(geoms == g) == 1 for g in segments])
+        single &= signals.in_contact[0]
+        np.testing.assert_allclose(
+            signals.slip_speed[0, single], expected[single], rtol=1e-7, atol=1e-12
+        )
+        assert np.all(signals.slip_speed[0] <= expected + 1e-12)
+        singles += int(np.count_nonzero(single))
+    assert checked > 0 and singles > 0
 
 
 def test_traces_are_consistent_with_the_task(traces):
@@ -70,7 +83,7 @@ def test_traces_are_consistent_with_the_task(traces):
     for t in traces:
         n = len(t.sliding_speed)
         assert t.in_contact.shape == t.sliding_speed.shape == (n, len(t.segments))
-        assert set(t.flags) == set(t.time_to_slip) == {"thesis", "tactile"}
+        assert set(t.flags) == set(t.time_to_slip) == {"thesis", "tactile", "slip_velocity"}
         for name in t.flags:
             assert t.flags[name].shape == (n, len(t.segments))
             tau = t.time_to_slip[name]
@@ -99,12 +112,9 @@ def _trace(n=400, loss_step=300, segments=2):
         segments=tuple(f"s{i}" for i in range(segments)),
         sliding_speed=speed,
         in_contact=np.ones((n, segments), dtype=bool),
-        flags={"thesis": np.zeros((n, segments), bool), "tactile": np.zeros((n, segments), bool)},
+        flags={name: np.zeros((n, segments), bool) for name in NAMES},
         control_steps=np.arange(0, n, 20),
-        time_to_slip={
-            "thesis": np.ones((n // 20, segments)),
-            "tactile": np.ones((n // 20, segments)),
-        },
+        time_to_slip={name: np.ones((n // 20, segments)) for name in NAMES},
         time_to_loss=np.ones(n // 20),
         joint_deviation_deg=np.zeros(n // 20),
         displacement_m=np.zeros(n),
@@ -117,19 +127,21 @@ def test_loss_modes_and_leads_of_made_up_traces():
     sliding = _trace()
     sliding.sliding_speed[250:300, 0] = 0.05  # slips 50 ms before the loss
     sliding.flags["tactile"][160:170, 1] = True  # flagged 140 ms ahead
-    sliding.time_to_slip["tactile"][12, 0] = 0.5  # predicted at step 240: 60 ms ahead
+    sliding.time_to_slip["slip_velocity"][12, 0] = 0.5  # predicted at step 240: 60 ms ahead
     give_way = _trace()
     give_way.joint_deviation_deg[10:] = 15.0  # the finger gave way from step 200
     give_way.time_to_loss[14] = 0.3  # loss predicted at step 280: 20 ms ahead
     other = _trace()
     other.flags["thesis"][50, 0] = True  # 250 ms ahead: outside the 200 ms window
     held = _trace(loss_step=None)
-    held.flags["thesis"][350, 0] = True  # fires in the held grasp's last 200 ms
-    table = sv.loss_table([sliding, give_way, other, held], ["thesis", "tactile"])
+    held.flags["thesis"][250, 0] = True  # fires in the held grasp's window: [100, 300)
+    held.flags["tactile"][350, 0] = True  # fires within a horizon of the end: not counted
+    table = sv.loss_table([sliding, give_way, other, held], NAMES)
     assert [r["mode"] for r in table["losses"]] == ["sliding", "finger give-way", "other"]
     leads = [r["lead_ms"] for r in table["losses"]]
     assert leads[0]["flags:tactile"] == pytest.approx(140.0)
-    assert leads[0]["slip:tactile"] == pytest.approx(60.0)
+    assert leads[0]["slip:slip_velocity"] == pytest.approx(60.0)
+    assert np.isnan(leads[0]["slip:tactile"])
     assert leads[0]["default"] == pytest.approx(60.0)
     assert leads[1]["loss"] == pytest.approx(20.0) and leads[1]["default"] == pytest.approx(20.0)
     assert np.isnan(leads[2]["flags:thesis"])
@@ -139,6 +151,7 @@ def test_loss_modes_and_leads_of_made_up_traces():
     assert table["alarm_within"]["100ms"]["flags:tactile"] == 0.0
     assert table["alarm_within"]["200ms"]["flags:tactile"] == pytest.approx(1 / 3)
     assert table["held_episodes"] == 1 and table["held_alarm_rate"]["flags:thesis"] == 1.0
+    assert table["held_alarm_rate"]["flags:tactile"] == 0.0
     assert table["modes"]["sliding"]["losses"] == 1
 
 
@@ -158,7 +171,7 @@ def test_summary_and_report(traces, tmp_path):
     assert json.loads((tmp_path / "s.json").read_text()) == json.loads(
         (tmp_path / "slip_validation.json").read_text()
     )
-    assert data["default_detector"] == "tactile"
+    assert data["default_detector"] == "slip_velocity"
     for d in data["detectors"].values():
         for key in ("precision", "recall", "prediction_accuracy", "onsets_predicted"):
             assert d[key] is None or 0.0 <= d[key] <= 1.0
@@ -185,6 +198,6 @@ def test_cli_writes_the_json_the_issue_names(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "tactile" in printed and "thesis" in printed and "report:" in printed
     data = json.loads(path.read_text())
-    assert set(data["detectors"]) == {"thesis", "tactile"} and data["n_episodes"] == 2
+    assert set(data["detectors"]) == set(NAMES) and data["n_episodes"] == 2
     assert cli.main([*args, "--speed-threshold", "-1", "--out", str(out)]) == 2
     assert "speed_threshold" in capsys.readouterr().err

@@ -38,6 +38,9 @@ its normalised time to slip is below 1; it is right when a slip step lies in
 window count (segments far from the object are trivially right). An onset is
 **predicted** when a prediction made before it, whose horizon reaches it, says
 slip; its **lead** is the onset's time minus the earliest such prediction.
+An onset less than a horizon into the series cannot be predicted a whole
+horizon ahead, so the same two figures are also given over the onsets at
+least one horizon in (``*_after_horizon``).
 """
 
 from __future__ import annotations
@@ -215,8 +218,9 @@ def prediction_scores(
     sliding speed (T, N) and contact (T, N) of the live run.
     """
     tp = fp = fn = tn = 0
-    onsets = predicted = 0
+    onsets = predicted = late = 0
     leads: list[float] = []
+    late_leads: list[float] = []
     for steps, tau, speed, in_contact in episodes:
         steps = np.asarray(steps, dtype=int)
         tau = _as_series(tau)
@@ -245,10 +249,13 @@ def prediction_scores(
         for s, found in enumerate(truth.events(speed)):
             for first, _ in found:
                 onsets += 1
+                late += first >= horizon
                 ahead = np.flatnonzero((steps < first) & (steps + horizon > first) & said[:, s])
                 if len(ahead):
                     predicted += 1
                     leads.append((first - steps[ahead[0]]) * truth.timestep * 1e3)
+                    if first >= horizon:
+                        late_leads.append(leads[-1])
     total = tp + fp + fn + tn
     return {
         "segment_steps": total,
@@ -259,4 +266,9 @@ def prediction_scores(
         "onsets_predicted": predicted / onsets if onsets else float("nan"),
         "lead_ms": leads,
         "lead_ms_median": float(np.median(leads)) if leads else float("nan"),
+        "onsets_after_horizon": late,
+        "onsets_predicted_after_horizon": len(late_leads) / late if late else float("nan"),
+        "lead_ms_median_after_horizon": float(np.median(late_leads))
+        if late_leads
+        else float("nan"),
     }

@@ -33,8 +33,16 @@ observables of the ``full_plus`` preset that look ahead;
 ``loss_warned_fraction`` is the share of losses they warn of at least
 ``warn_ms`` (50 ms) ahead. Warnings are only useful when held grasps do
 not raise them all the time, so the report gives, per signal, the share of
-``loss_window_s`` windows of held grasps (the same-length windows before
-the end of the episodes that were never lost) in which it fires.
+held grasps (episodes never lost) in whose last ``loss_window_s`` window it
+fires; that window ends one branch horizon before the episode does, so that
+no prediction in it looks past the end.
+
+Under the constant-force baseline the branch is the live future bit for bit
+(the same constant action), so the predictions are the detectors' own
+future flags and the exact future loss within the horizon: the prediction
+scores measure the detectors, and the loss prediction cannot miss a loss
+within its horizon. Under a policy whose action changes, the branch holds
+the current action and is a forecast.
 
 ``--tune`` scores a grid of ``TactileDetectorConfig`` on the split's
 recorded rows (the live flags only; no extra rollouts) and reports the
@@ -77,7 +85,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 # The detector whose slip prediction the default signals use.
-DEFAULT_DETECTOR = "tactile"
+DEFAULT_DETECTOR = "slip_velocity"
 # The signals a loss warning is looked for in, in the report's order.
 _LOSS_SIGNALS = ("flags", "slip prediction")
 
@@ -359,9 +367,18 @@ def loss_table(
                 "lead_ms": leads,
             }
         )
-    held = [t for t in traces if t.loss_step is None and len(t.sliding_speed) > window]
+    # A held grasp's window ends a horizon before the episode does, so that no
+    # prediction in it looks past the end (where the grasp may yet be lost).
+    held = [t for t in traces if t.loss_step is None and len(t.sliding_speed) - t.horizon > window]
     false_rate = {
-        s: float(np.mean([np.isfinite(_lead_ms(t, s, len(t.sliding_speed), window)) for t in held]))
+        s: float(
+            np.mean(
+                [
+                    np.isfinite(_lead_ms(t, s, len(t.sliding_speed) - t.horizon, window))
+                    for t in held
+                ]
+            )
+        )
         if held
         else float("nan")
         for s in signals
@@ -453,6 +470,9 @@ def summarize(
             "prediction_accuracy": p["accuracy"],
             "onsets_predicted": p["onsets_predicted"],
             "lead_ms_median": p["lead_ms_median"],
+            "onsets_predicted_after_horizon": p["onsets_predicted_after_horizon"],
+            "lead_ms_median_after_horizon": p["lead_ms_median_after_horizon"],
+            "onsets_after_horizon": p["onsets_after_horizon"],
             "prediction_precision": p["precision"],
             "prediction_recall": p["recall"],
             "step_precision": d["step_precision"],
@@ -543,6 +563,11 @@ def _markdown(summary: dict[str, Any], split: str, tune: list[dict] | None) -> s
         ("prediction precision / recall", ("prediction_precision", "prediction_recall"), 3),
         ("onsets predicted ahead", "onsets_predicted", 3),
         ("lead time p10 / p50 / p90 (ms)", "lead_ms_p10_p50_p90", 0),
+        (
+            "onsets a horizon or more in: predicted / median lead (ms)",
+            ("onsets_predicted_after_horizon", "lead_ms_median_after_horizon"),
+            3,
+        ),
         ("alarm onsets / slip onsets", ("alarms", "onsets"), 0),
     ]
     lines = [

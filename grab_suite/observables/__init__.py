@@ -2,13 +2,15 @@
 
 ``contacts`` (sensors and contact forces), ``slip`` (the slip
 detectors), ``prediction`` (branching the simulation) and ``presets`` (which
-observables a task enables) are submodules; the detector is re-exported here.
+observables a task enables) are submodules; the detectors are re-exported here.
 """
 
 from grab_suite.observables.slip import (
     DETECTORS,
+    Detector,
     SlipDetector,
     SlipDetectorConfig,
+    SlipVelocityDetectorConfig,
     TactileDetectorConfig,
     count_crossings,
     crossing_frequency,
@@ -17,8 +19,10 @@ from grab_suite.observables.slip import (
 
 __all__ = [
     "DETECTORS",
+    "Detector",
     "SlipDetector",
     "SlipDetectorConfig",
+    "SlipVelocityDetectorConfig",
     "TactileDetectorConfig",
     "count_crossings",
     "crossing_frequency",

@@ -2,16 +2,22 @@
 
 For each contact segment of the hand, MuJoCo's ``contact`` sensor reports the
 segment's strongest contact with the object (found, force in the contact
-frame with the normal first, position in the world), and its ``distance``
+frame with the normal first, position and normal in the world), and its ``distance``
 sensor the signed segment-object distance that the slip detector reads. The
 sensors follow the hand and object they are retargeted to. They measure
 against the object's body, so against every collision geom it holds: the
 convex pieces of a decomposed mesh count as one object (a finger on a mug's
 handle reads as a finger on its wall does).
 
-Each segment's body also has a ``framepos`` and a ``framequat`` sensor, so
-that a branch of the simulation (``mujoco.rollout``, which records
-``sensordata`` only) can express the contact position in the segment's frame:
+Each segment's body also has ``framepos``, ``framequat``, ``framelinvel`` and
+``frameangvel`` sensors, and the object's body ``framepos``, ``framelinvel``
+and ``frameangvel``, so that a branch of the simulation (``mujoco.rollout``,
+which records ``sensordata`` only) can express the contact position in the
+segment's frame and the slip velocity at the contact: the velocity of the
+object's surface relative to the segment's at the contact point, tangential
+to the contact normal. That is what an optical tactile sensor measures from
+the flow of its gel's markers (GelSight: Yuan, Srinivasan and Adelson,
+"Measurement of shear and slip with a GelSight tactile sensor", ICRA 2015).
 ``SignalColumns`` reads the slip detectors' inputs (``SlipSignals``) from
 rows of ``sensordata``.
 
@@ -42,8 +48,11 @@ __all__ = [
 # Distance sensors report at most this (m): beyond it a segment is simply out
 # of contact for the slip detector.
 DISTANCE_CUTOFF = 0.01
-# Values per contact sensor reading: found (1), force (3), position (3).
-_CONTACT_VALUES = 7
+# Values per contact sensor reading: found (1), force (3), position (3), normal (3).
+_CONTACT_VALUES = 10
+# Frame sensors of each segment's body and of the object's body (world frame).
+_SEGMENT_FRAME_SENSORS = ("framepos", "framequat", "framelinvel", "frameangvel")
+_OBJECT_FRAME_SENSORS = ("framepos", "framelinvel", "frameangvel")
 
 
 class SegmentContacts:
@@ -66,7 +75,7 @@ class SegmentContacts:
                 geom1=geom,
                 body2=object_body,
                 num=1,
-                data="found force pos",
+                data="found force pos normal",
                 reduce="maxforce",
             )
             for i, geom in enumerate(segment_geoms)
@@ -82,14 +91,16 @@ class SegmentContacts:
             for i, geom in enumerate(segment_geoms)
         ]
         self._frame_sensors = [
-            (
-                sensors.add("framepos", name=f"segment_pos_{i}", objtype="xbody", objname=g.parent),
-                sensors.add(
-                    "framequat", name=f"segment_quat_{i}", objtype="xbody", objname=g.parent
-                ),
+            tuple(
+                sensors.add(kind, name=f"segment_{kind[5:]}_{i}", objtype="xbody", objname=g.parent)
+                for kind in _SEGMENT_FRAME_SENSORS
             )
             for i, g in enumerate(segment_geoms)
         ]
+        self._object_sensors = tuple(
+            sensors.add(kind, name=f"object_{kind[5:]}", objtype="xbody", objname=object_body)
+            for kind in _OBJECT_FRAME_SENSORS
+        )
         self._segment_geoms = list(segment_geoms)
 
     @property
@@ -115,14 +126,17 @@ class SegmentContacts:
                     f"the hand has {len(segment_geoms)} contact segments, the sensors {len(self)}"
                 )
             self._segment_geoms = list(segment_geoms)
-            for geom, c, d, (fp, fq) in zip(
+            for geom, c, d, frame in zip(
                 segment_geoms, self._contact_sensors, self._distance_sensors, self._frame_sensors
             ):
                 c.geom1 = d.geom1 = geom
-                fp.objname = fq.objname = geom.parent
+                for sensor in frame:
+                    sensor.objname = geom.parent
         if object_body is not None:
             for sensor in (*self._contact_sensors, *self._distance_sensors):
                 sensor.body2 = object_body
+            for sensor in self._object_sensors:
+                sensor.objname = object_body
 
     def distance_sensor_ids(self, physics: mjcf.Physics) -> np.ndarray:
         """Indices of the distance sensors in the compiled model, shape ``[n_segments]``."""
@@ -143,16 +157,25 @@ class SegmentContacts:
         friction = np.array(
             [max(model.geom_friction[g, 0], model.geom_friction[objects, 0].max()) for g in geoms]
         )
+        segment = [adr(f[k] for f in self._frame_sensors) for k in range(4)]
+        obj = adr(self._object_sensors)
         return SignalColumns(
             distance=adr(self._distance_sensors),
             contact=adr(self._contact_sensors),
-            segment_pos=adr(s for s, _ in self._frame_sensors),
-            segment_quat=adr(q for _, q in self._frame_sensors),
+            segment_pos=segment[0],
+            segment_quat=segment[1],
             friction=friction,
+            segment_linvel=segment[2],
+            segment_angvel=segment[3],
+            object_pos=int(obj[0]),
+            object_linvel=int(obj[1]),
+            object_angvel=int(obj[2]),
         )
 
     def readings(self, physics: mjcf.Physics) -> np.ndarray:
-        """``[n_segments, 7]``: found, force (contact frame, normal first), position (world).
+        """``[n_segments, 10]``: found, force (contact frame, normal first), position, normal.
+
+        Position and normal are in the world frame.
 
         Computed by MuJoCo in the step's constraint stage.
         """
@@ -191,6 +214,9 @@ class SlipSignals:
       position: (T, N, 3) its position in the segment's body frame (m), 0
         without contact.
       in_contact: (T, N) bool, a contact was found.
+      slip_speed: (T, N) the slip velocity's magnitude at that contact (m/s):
+        the object's surface velocity relative to the segment's at the
+        contact point, tangential to the normal; 0 without contact.
     """
 
     distance: np.ndarray
@@ -198,6 +224,7 @@ class SlipSignals:
     friction_share: np.ndarray
     position: np.ndarray
     in_contact: np.ndarray
+    slip_speed: np.ndarray
 
     def __len__(self) -> int:
         return len(self.distance)
@@ -208,7 +235,8 @@ class SignalColumns:
     """``sensordata`` addresses of each segment's sensors in one compiled model.
 
     ``friction`` is each segment's sliding friction coefficient against the
-    object (MuJoCo's default mixing: the larger of the two geoms').
+    object (MuJoCo's default mixing: the larger of the two geoms'). The
+    ``object_*`` addresses are single sensors (3 values each).
     """
 
     distance: np.ndarray
@@ -216,6 +244,11 @@ class SignalColumns:
     segment_pos: np.ndarray
     segment_quat: np.ndarray
     friction: np.ndarray
+    segment_linvel: np.ndarray
+    segment_angvel: np.ndarray
+    object_pos: int
+    object_linvel: int
+    object_angvel: int
 
     def signals(self, sensordata: np.ndarray) -> SlipSignals:
         """``SlipSignals`` from (T, nsensordata) rows of ``sensordata``."""
@@ -227,13 +260,29 @@ class SignalColumns:
         share = np.where(found, tangential / (self.friction * np.maximum(normal, 1e-12)), 0.0)
         xpos = rows[:, self.segment_pos[:, None] + np.arange(3)]
         quat = rows[:, self.segment_quat[:, None] + np.arange(4)]
-        local = _rotate_inverse(quat, contact[..., 4:7] - xpos)
+        point = contact[..., 4:7]
+        local = _rotate_inverse(quat, point - xpos)
+
+        def vector(adr: np.ndarray | int) -> np.ndarray:
+            return rows[:, np.asarray(adr)[..., None] + np.arange(3)]
+
+        segment_v = vector(self.segment_linvel) + np.cross(
+            vector(self.segment_angvel), point - xpos
+        )
+        object_at = point - vector(self.object_pos)[:, None, :]
+        object_v = vector(self.object_linvel)[:, None, :] + np.cross(
+            vector(self.object_angvel)[:, None, :], object_at
+        )
+        relative = object_v - segment_v
+        n = contact[..., 7:10]
+        tangential = relative - np.sum(relative * n, axis=-1, keepdims=True) * n
         return SlipSignals(
             distance=rows[:, self.distance],
             normal_force=normal,
             friction_share=share,
             position=np.where(found[..., None], local, 0.0),
             in_contact=found,
+            slip_speed=np.where(found, np.linalg.norm(tangential, axis=-1), 0.0),
         )
 
 

@@ -12,9 +12,10 @@ A crossing is a change of contact state: in contact (distance < 0) to out of
 contact (distance >= 0), or back. Both directions count, so one loss and
 regain of contact is two crossings.
 
-Two detectors share one interface (``flags`` over a ``SlipSignals`` series,
+Three detectors share one interface (``flags`` over a ``SlipSignals`` series,
 causal, one row per physics step; ``history_samples`` rows of the past they
-need), so that the live simulation and a branch of it are read alike:
+need), so that the live simulation and a branch of it are read alike; any
+object with that interface (``Detector``) can be given to the task too:
 
 * ``thesis`` (``SlipDetectorConfig``): the crossing frequency over a 50 ms
   window above 20 Hz, as the thesis describes it. Over 50 ms one crossing is
@@ -27,12 +28,23 @@ need), so that the live simulation and a branch of it are read alike:
   sliding. Its parameters were chosen on the train split against the ground
   truth of ``grab_suite.analysis.slip_metrics`` (``grab-suite slip-validate
   --split train --tune``).
+* ``slip_velocity`` (``SlipVelocityDetectorConfig``): the slip velocity at
+  the segment's strongest contact (the object's surface velocity relative to
+  the segment's there, tangential to the normal): at least ``min_steps`` of
+  the last ``window_s`` faster than ``speed_threshold``. That is the slip
+  definition of ``grab_suite.analysis.slip_metrics`` applied to the one
+  contact the sensor reports, so against that ground truth it is close to
+  exact by construction. A hand senses it with an optical tactile sensor,
+  which measures the slip field from the motion of its gel's markers (Yuan,
+  Srinivasan and Adelson, ICRA 2015); in a branch of the simulation it is
+  the simulator's own slip, which is why it is the default of the
+  ``full_plus`` observations' predictions.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -44,6 +56,7 @@ __all__ = [
     "Detector",
     "SlipDetector",
     "SlipDetectorConfig",
+    "SlipVelocityDetectorConfig",
     "TactileDetectorConfig",
     "count_crossings",
     "crossing_frequency",
@@ -52,6 +65,7 @@ __all__ = [
 ]
 
 
+@runtime_checkable
 class Detector(Protocol):
     """A slip detector: per-step flags from a series of sensor readings."""
 
@@ -202,23 +216,81 @@ class TactileDetectorConfig:
         return chatter | sliding
 
 
+@dataclasses.dataclass(frozen=True)
+class SlipVelocityDetectorConfig:
+    """Parameters of the slip-velocity detector (see the module docstring).
+
+    A step is flagged when the segment touches the object and, over the last
+    ``window_s`` (the step included), at least ``min_steps`` steps had a slip
+    velocity above ``speed_threshold``. The defaults are the ground truth's
+    slip definition (``SlipTruth``: 5 mm/s, 3 of 10 ms); on the train split
+    (202 episodes, every fourth, under the constant-force baseline) they
+    score best of a grid of 4-6 mm/s, 1-3 steps and 1-10 ms windows.
+
+    Attributes:
+      speed_threshold: Slip velocity above which a step slides (m/s).
+      window_s: Trailing window (s).
+      min_steps: Sliding steps within it that flag slip.
+      timestep: Sampling period (s): the physics timestep.
+    """
+
+    speed_threshold: float = 0.005
+    window_s: float = 0.010
+    min_steps: int = 3
+    timestep: float = 0.001
+    name: str = dataclasses.field(default="slip_velocity", init=False)
+
+    def __post_init__(self) -> None:
+        for name in ("speed_threshold", "window_s", "timestep"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(
+                    f"SlipVelocityDetectorConfig.{name} must be positive, got {value!r}"
+                )
+        if int(self.min_steps) != self.min_steps or not 1 <= self.min_steps <= self.window_samples:
+            raise ValueError(
+                f"SlipVelocityDetectorConfig.min_steps must be an integer from 1 to the "
+                f"window's {self.window_samples} steps, got {self.min_steps!r}"
+            )
+
+    @property
+    def window_samples(self) -> int:
+        return max(1, round(self.window_s / self.timestep))
+
+    @property
+    def history_samples(self) -> int:
+        return self.window_samples - 1
+
+    def flags(self, signals: SlipSignals) -> np.ndarray:
+        sliding = (
+            np.asarray(signals.in_contact) & (signals.slip_speed > self.speed_threshold)
+        ).astype(int)
+        cumulative = np.cumsum(sliding, axis=0)
+        w = self.window_samples
+        before = np.zeros_like(cumulative)
+        before[w:] = cumulative[:-w] if len(cumulative) > w else before[w:]
+        return (cumulative - before >= self.min_steps) & np.asarray(signals.in_contact)
+
+
 DETECTORS: dict[str, Detector] = {
     "thesis": SlipDetectorConfig(),
     "tactile": TactileDetectorConfig(),
+    "slip_velocity": SlipVelocityDetectorConfig(),
 }
 
 
 def resolve_detector(detector: str | Detector) -> Detector:
-    """A detector by name (``DETECTORS``) or a detector config as given."""
-    if isinstance(detector, (SlipDetectorConfig, TactileDetectorConfig)):
+    """A detector by name (``DETECTORS``), or any object with the ``Detector`` interface."""
+    if isinstance(detector, str):
+        if detector in DETECTORS:
+            return DETECTORS[detector]
+    elif isinstance(detector, Detector):
         return detector
-    try:
-        return DETECTORS[detector]
-    except (KeyError, TypeError):
-        raise ValueError(
-            f"unknown slip detector {detector!r}; valid: {', '.join(DETECTORS)}, or a "
-            "SlipDetectorConfig or TactileDetectorConfig"
-        ) from None
+    raise ValueError(
+        f"unknown slip detector {detector!r}; valid: {', '.join(DETECTORS)}, or an object "
+        "with the Detector interface (name, timestep, history_samples, flags), such as a "
+        "SlipDetectorConfig, TactileDetectorConfig or SlipVelocityDetectorConfig"
+    )
 
 
 def first_flag(flags: np.ndarray, horizon: int) -> np.ndarray:
