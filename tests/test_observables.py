@@ -17,16 +17,22 @@ TABLE_3_3 = [
     ("contact_normal_force", 15),
     ("slip_prediction", 15),
 ]
+# The groups beyond Table 3.3, off in the thesis's presets, on in full_plus.
+BEYOND = [("contact_tangential_force", 15), ("loss_prediction", 1)]
 
 
 def test_presets_match_table_3_3():
-    assert list(presets.ObservationSettings._fields) == [name for name, _ in TABLE_3_3]
-    assert dict(TABLE_3_3) == dict(presets.SIZES)
+    groups = TABLE_3_3 + BEYOND
+    assert list(presets.ObservationSettings._fields) == [name for name, _ in groups]
+    assert dict(groups) == dict(presets.SIZES)
     sizes = {
         name: sum(presets.SIZES[g] for g, spec in settings._asdict().items() if spec.enabled)
         for name, settings in presets.PRESETS.items()
     }
-    assert sizes == {"full": 161, "no_slip": 146, "proprio_only": 86}
+    assert sizes == {"full": 161, "no_slip": 146, "proprio_only": 86, "full_plus": 177}
+    # full_plus is full, in Table 3.3's order, then the two groups beyond it
+    plus = [g for g, spec in presets.FULL_PLUS._asdict().items() if spec.enabled]
+    assert plus == [name for name, _ in groups]
     with pytest.raises(ValueError, match="unknown observation settings 'all'"):
         presets.resolve("all")
 
@@ -48,6 +54,38 @@ def test_environment_observation_layout(task, settings, size):
             assert int(np.prod(spec[key].shape)) == presets.SIZES[group], key
     timestep = env.reset()
     assert presets.flatten(timestep.observation, settings).shape == (size,)
+
+
+def test_full_plus_observations():
+    """Tangential forces inside the friction cone; the loss prediction is the branch's."""
+    env = suite.load(
+        "sphere_medium",
+        "stabilize_constant",
+        task_kwargs={
+            "random": 0,
+            "observation_settings": "full_plus",
+            "slip_detector": "slip_velocity",
+        },
+    )
+    timestep = env.reset()
+    assert presets.flatten(timestep.observation, presets.FULL_PLUS).shape == (177,)
+    task = env.task
+    mu = task.slip_predictor.columns.friction
+    seen = 0
+    for _ in range(5):
+        timestep = env.step(task.initial_joint_forces)
+        obs = timestep.observation
+        tangential, normal = obs["contact_tangential_force"], obs["contact_normal_force"]
+        assert np.all(tangential >= 0)
+        # Coulomb: the solved force lies in the (elliptic) friction cone
+        assert np.all(tangential <= mu * normal * (1 + 1e-6) + 1e-9)
+        seen += int(np.count_nonzero(tangential > 0))
+        outlook = task.slip_outlook(env.physics)
+        np.testing.assert_array_equal(obs["loss_prediction"], [outlook.time_to_loss])
+        np.testing.assert_array_equal(obs["slip_prediction"], outlook.time_to_slip)
+        if timestep.last():
+            break
+    assert seen > 0
 
 
 def test_proprio_only_preset():

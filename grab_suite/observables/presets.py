@@ -27,8 +27,10 @@ Two groups beyond the thesis's follow them, off in those presets:
 
 ``FULL_PLUS`` enables all 11 groups (177): Table 3.3 in its order, then the
 tangential force a fingertip force sensor gives and the normalised time to
-the grasp loss the slip branch predicts. The ``stabilize_*_plus`` tasks use
-it, with the ``tactile`` slip detector. Each group's noise and
+the grasp loss the slip branch predicts. The detector its slip prediction
+applies is the task's ``slip_detector`` (``thesis`` unless set), so the
+validated set-up is ``task_kwargs={"observation_settings": "full_plus",
+"slip_detector": "slip_velocity"}`` (``grab-suite slip-validate``). Each group's noise and
 delay are data too: an ``ObservableSpec`` with a corruptor (e.g. Gaussian
 noise) and a delay in control steps, turned into composer observable options
 by :func:`make_options`.

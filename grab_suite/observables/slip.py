@@ -149,11 +149,11 @@ class TactileDetectorConfig:
       faster than ``drift_speed`` over that time, and its tangential force is
       at least ``friction_share`` of mu times its normal force.
 
-    The defaults were chosen on the train split (80 episodes, every tenth,
-    under the constant-force baseline), by the best worst-of precision and
-    recall at 5 mm/s and +/-50 ms over a grid of min_crossings 3-4, drift
-    speed 0-8 mm/s over 3 ms and friction share 0.95-0.99: precision 0.74,
-    recall 0.74 there (the thesis detector: 0.62, 0.66).
+    The defaults were chosen on the train split (202 episodes, every fourth
+    usable one, under the constant-force baseline), by the worst of precision
+    and recall at 5 mm/s and +/-50 ms over a grid of 324 settings
+    (``slip_validation.TUNE_GRID``): precision 0.789, recall 0.790, within
+    0.001 of the grid's best (the thesis detector: 0.693, 0.720 there).
 
     Attributes:
       crossing_window_s: Window of the chatter test (s).
@@ -224,8 +224,10 @@ class SlipVelocityDetectorConfig:
     ``window_s`` (the step included), at least ``min_steps`` steps had a slip
     velocity above ``speed_threshold``. The defaults are the ground truth's
     slip definition (``SlipTruth``: 5 mm/s, 3 of 10 ms); on the train split
-    (202 episodes, every fourth, under the constant-force baseline) they
-    score best of a grid of 4-6 mm/s, 1-3 steps and 1-10 ms windows.
+    (202 episodes, every fourth usable one, under the constant-force
+    baseline) they score best of a grid of 4-6 mm/s, 1-3 steps and 1-10 ms
+    windows: precision and recall 1.000 against that truth (0.582 and 1.000
+    against a 20 mm/s truth, for which the threshold would be raised).
 
     Attributes:
       speed_threshold: Slip velocity above which a step slides (m/s).
