@@ -66,8 +66,13 @@ def test_experiment_writes_report(tmp_path, capsys):
     assert results["summary"]["n_episodes"] == 2
     assert all(0.0 <= r["relative_duration"] <= 1.0 for r in results["records"])
     assert (out / "baseline" / "fig4_1_durations.png").stat().st_size > 1000
+    slip = json.loads((out / "slip_validation" / "slip_validation.json").read_text())
+    assert slip["n_episodes"] == 2 and slip["split"] == "test"
     report = (out / "report.md").read_text()
     assert "synthetic" in report
+    assert "## Slip signal against ground truth" in report
+    for name in slip["detectors"]:
+        assert f"| `{name}` |" in report
     for controller in ("baseline (constant forces)", *compared):
         assert f"| {controller} | 2 |" in report, controller
 
@@ -101,6 +106,7 @@ def test_bench_prints_ratio(capsys):
     assert float(out.split("reset:")[1].split()[0]) > 0
     # The table names both tasks in full, so its rows can be told apart.
     assert "stabilize_constant_noslip" in out and "stabilize_constant " in out
+    assert 0 < float(out.split("step time ratio")[1].split()[0]) < 5
 
 
 def test_verbose_turns_on_debug_logging(capsys):

@@ -310,10 +310,11 @@ def _alarms(trace: EpisodeTrace, signal: str) -> tuple[np.ndarray, np.ndarray]:
         return steps, (trace.time_to_slip[name] < 1.0).any(axis=1)
     if kind == "loss":
         return steps, trace.time_to_loss < 1.0
-    if kind == "default":
-        return steps, (trace.time_to_slip[DEFAULT_DETECTOR] < 1.0).any(axis=1) | (
-            trace.time_to_loss < 1.0
-        )
+    if kind == "default":  # the loss prediction, with the default detector's when it ran
+        fired = trace.time_to_loss < 1.0
+        if DEFAULT_DETECTOR in trace.time_to_slip:
+            fired = fired | (trace.time_to_slip[DEFAULT_DETECTOR] < 1.0).any(axis=1)
+        return steps, fired
     raise ValueError(f"unknown signal {signal!r}")
 
 
@@ -328,10 +329,7 @@ def _lead_ms(trace: EpisodeTrace, signal: str, end: int, window: int) -> float:
 
 def _signals(detectors: Sequence[str]) -> list[str]:
     return (
-        [f"flags:{d}" for d in detectors]
-        + [f"slip:{d}" for d in detectors]
-        + ["loss"]
-        + (["default"] if DEFAULT_DETECTOR in detectors else [])
+        [f"flags:{d}" for d in detectors] + [f"slip:{d}" for d in detectors] + ["loss", "default"]
     )
 
 
@@ -566,7 +564,7 @@ def _markdown(summary: dict[str, Any], split: str, tune: list[dict] | None) -> s
         (
             "onsets a horizon or more in: predicted / median lead (ms)",
             ("onsets_predicted_after_horizon", "lead_ms_median_after_horizon"),
-            3,
+            (3, 0),
         ),
         ("alarm onsets / slip onsets", ("alarms", "onsets"), 0),
     ]
@@ -590,7 +588,8 @@ def _markdown(summary: dict[str, Any], split: str, tune: list[dict] | None) -> s
         for n in names:
             d = summary["detectors"][n]
             if isinstance(key, tuple):
-                cells.append(" / ".join(_fmt(d[k], digits) for k in key))
+                places = digits if isinstance(digits, tuple) else (digits,) * len(key)
+                cells.append(" / ".join(_fmt(d[k], p) for k, p in zip(key, places)))
             elif key == "lead_ms_p10_p50_p90":
                 cells.append(" / ".join(_fmt(v, digits) for v in d[key]))
             else:
@@ -680,12 +679,15 @@ def _figures(
     ):
         values = np.concatenate(values) if values else np.zeros(0)
         if len(values):
-            ax.hist(np.maximum(values, 1e-7), bins=bins, density=True, histtype="step", label=label)
+            weights = np.full(len(values), 1.0 / len(values))
+            ax.hist(
+                np.maximum(values, 1e-7), bins=bins, weights=weights, histtype="step", label=label
+            )
     ax.axvline(truth.speed_threshold, color="k", ls="--", label="slip threshold")
     ax.set(
         xscale="log",
-        xlabel="sliding speed (m/s)",
-        ylabel="density",
+        xlabel="sliding speed (m/s; 1e-7 and below in the first bin)",
+        ylabel="fraction of in-contact steps",
         title="Sliding speed at the object contacts",
     )
     ax.legend(fontsize=8)
