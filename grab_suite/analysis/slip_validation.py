@@ -75,8 +75,10 @@ __all__ = [
     "DEFAULT_DETECTOR",
     "EpisodeTrace",
     "LossSettings",
+    "loss_table",
     "run_traces",
     "summarize",
+    "trace_episode",
     "tune_tactile",
     "validate",
     "write_report",
@@ -155,26 +157,25 @@ class EpisodeTrace:
     signals: SlipSignals | None = None
 
 
-def _run_group(
-    episodes: list[Episode],
-    detectors: tuple[str, ...],
-    params: physics_defaults.PhysicsParameters,
-    keep_signals: bool,
-) -> list[EpisodeTrace]:
-    """Replays one object's episodes under the baseline and records their traces."""
-    from grab_suite import suite
+def trace_episode(
+    env: Any,
+    episode_id: str,
+    detectors: Sequence[str] = tuple(DETECTORS),
+    *,
+    keep_signals: bool = False,
+) -> EpisodeTrace:
+    """Replays one episode in ``env`` under the baseline and records its trace.
 
-    env = suite.load(
-        episodes[0].object_name,
-        "stabilize_constant_noslip",
-        task_kwargs={"episodes": episodes, "random": 0, "physics_params": params},
-    )
+    ``env`` is any dm_env environment around a ``GraspStability`` task (from
+    ``suite.load``, or ``composer.Environment(make_task(prop))`` around your
+    own object); its task's observations and detector do not matter, every
+    detector of ``detectors`` reads the same branches.
+    """
     task = env.task
     task.record_substeps(True)
     substeps = round(task.control_timestep / task.physics_timestep)
-    traces = []
-    for episode in episodes:
-        task.select_episode(episode.id)
+    task.select_episode(episode_id)
+    try:
         timestep = env.reset()
         physics = env.physics
         joints = physics.bind(task.hand.joints)
@@ -193,30 +194,49 @@ def _run_group(
                 break
             timestep = env.step(action)
         record = task.substep_record()
-        signals = record.columns.signals(record.sensordata)
-        lost = record.lost
-        traces.append(
-            EpisodeTrace(
-                episode_id=episode.id,
-                object_name=episode.object_name,
-                timestep=record.timestep,
-                horizon=task.slip_predictor.horizon,
-                segments=tuple(g.name for g in task.hand.contact_geoms),
-                sliding_speed=record.sliding_speed,
-                in_contact=signals.in_contact,
-                flags={name: DETECTORS[name].flags(signals) for name in detectors},
-                control_steps=np.array(steps),
-                time_to_slip={name: np.array(v) for name, v in slip.items()},
-                time_to_loss=np.array(loss),
-                joint_deviation_deg=np.array(deviation),
-                displacement_m=record.displacement_m,
-                rotation_deg=record.rotation_deg,
-                loss_step=int(np.argmax(lost)) if lost.any() else None,
-                signals=signals if keep_signals else None,
-            )
-        )
-    env.close()
-    return traces
+    finally:
+        task.select_episode(None)
+        task.record_substeps(False)
+    signals = record.columns.signals(record.sensordata)
+    lost = record.lost
+    return EpisodeTrace(
+        episode_id=episode_id,
+        object_name=task.prop.mjcf_model.model,
+        timestep=record.timestep,
+        horizon=task.slip_predictor.horizon,
+        segments=tuple(g.name for g in task.hand.contact_geoms),
+        sliding_speed=record.sliding_speed,
+        in_contact=signals.in_contact,
+        flags={name: DETECTORS[name].flags(signals) for name in detectors},
+        control_steps=np.array(steps),
+        time_to_slip={name: np.array(v) for name, v in slip.items()},
+        time_to_loss=np.array(loss),
+        joint_deviation_deg=np.array(deviation),
+        displacement_m=record.displacement_m,
+        rotation_deg=record.rotation_deg,
+        loss_step=int(np.argmax(lost)) if lost.any() else None,
+        signals=signals if keep_signals else None,
+    )
+
+
+def _run_group(
+    episodes: list[Episode],
+    detectors: tuple[str, ...],
+    params: physics_defaults.PhysicsParameters,
+    keep_signals: bool,
+) -> list[EpisodeTrace]:
+    """Replays one object's episodes under the baseline and records their traces."""
+    from grab_suite import suite
+
+    env = suite.load(
+        episodes[0].object_name,
+        "stabilize_constant_noslip",
+        task_kwargs={"episodes": episodes, "random": 0, "physics_params": params},
+    )
+    try:
+        return [trace_episode(env, e.id, detectors, keep_signals=keep_signals) for e in episodes]
+    finally:
+        env.close()
 
 
 def run_traces(
