@@ -72,6 +72,8 @@ class RunSpec:
       action_mode: The task's ``absolute`` or ``residual`` actions.
       slip_horizon: Physics steps of the slip prediction.
       config: PPO config name (``thesis``, ``improved``, ``quick``).
+      slip_branch: The task's ``slip_branch`` (``TaskConfig``): ``exact``,
+        or ``legacy`` for a policy trained before the branch was exact.
     """
 
     domain: str = "all"
@@ -81,6 +83,7 @@ class RunSpec:
     action_mode: str = "residual"
     slip_horizon: int = DEFAULT_SLIP_HORIZON
     config: str = "improved"
+    slip_branch: str = "exact"
 
     def __post_init__(self) -> None:
         if self.action_space not in ACTION_SPACES:
@@ -112,6 +115,7 @@ def make_env(spec: RunSpec, *, split: str | None = None, seed: int = 0, **task_k
             "split": spec.split if split is None else split,
             "action_mode": spec.action_mode,
             "slip_horizon": spec.slip_horizon,
+            "slip_branch": spec.slip_branch,
             **task_kwargs,
         },
     )
@@ -286,7 +290,7 @@ def run_controller(
         "task": spec.task,
         "wrap": wrapper_for(spec),
         "action_mode": spec.action_mode,
-        "task_kwargs": {"slip_horizon": spec.slip_horizon},
+        "task_kwargs": {"slip_horizon": spec.slip_horizon, "slip_branch": spec.slip_branch},
     }
 
 

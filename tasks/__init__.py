@@ -88,7 +88,7 @@ def make_task(
       **options: ``TaskConfig`` fields that override ``config``'s
         (``reward``, ``action_mode``, ``control_timestep``,
         ``observation_settings``, ``slip_horizon``, ``grasp_loss``,
-        ``physics_params``, ``slip_detector``).
+        ``physics_params``, ``slip_detector``, ``slip_branch``).
 
     Raises:
       TypeError: ``prop`` is not a prop or a collection of props, or an

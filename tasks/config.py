@@ -24,6 +24,7 @@ __all__ = [
     "DEFAULT_SLIP_HORIZON",
     "MAX_SLIP_HORIZON",
     "REWARDS",
+    "SLIP_BRANCHES",
     "GraspLoss",
     "TaskConfig",
     "check_random",
@@ -40,6 +41,8 @@ DEFAULT_CONTROL_TIMESTEP = 0.01
 # Slip prediction horizon in physics steps: 100 ms, the human frictional grip
 # response time (thesis Sec. 1.1): what a reflex could still act on.
 DEFAULT_SLIP_HORIZON = 100
+# How the slip branch is made (TaskConfig.slip_branch).
+SLIP_BRANCHES = ("exact", "legacy")
 # Longest horizon accepted: 1000 steps, 1 s at the thesis's 1 ms timestep and
 # ten times the grip response time. The prediction runs this many physics
 # steps at every control step, so longer horizons make a task unusably slow.
@@ -98,6 +101,12 @@ class TaskConfig:
         3.9; ``tactile``; ``slip_velocity``; see
         ``grab_suite.observables.slip``), or a detector object (e.g. a
         ``TactileDetectorConfig`` with other parameters); stored resolved.
+      slip_branch: ``exact``: the branch is the live simulation's future
+        (the wrist poses the live loop applies, the detector reading the
+        branch after the live recent past). ``legacy``: the branch of earlier
+        releases, whose wrist ran one physics step ahead of the live one and
+        whose detector read the branch alone; only for policies trained on
+        it (the shipped one), so that they see the inputs they learnt from.
     """
 
     reward: str = "constant"
@@ -108,8 +117,13 @@ class TaskConfig:
     grasp_loss: GraspLoss = GraspLoss()
     physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT
     slip_detector: str | Detector = SlipDetectorConfig()
+    slip_branch: str = "exact"
 
     def __post_init__(self) -> None:
+        if self.slip_branch not in SLIP_BRANCHES:
+            raise ValueError(
+                f"unknown slip_branch {self.slip_branch!r}; valid: {', '.join(SLIP_BRANCHES)}"
+            )
         if self.reward not in REWARDS:
             raise ValueError(f"unknown reward {self.reward!r}; valid: {', '.join(REWARDS)}")
         if self.action_mode not in ACTION_MODES:

@@ -357,6 +357,7 @@ class GraspStability(composer.Task):
         self._observation_settings = config.observations
         self._slip_horizon = config.slip_horizon
         self._slip_detector = config.slip_detector
+        self._legacy_branch = config.slip_branch == "legacy"
         self._predictor: SlipPredictor | None = None
         self._outlook: tuple[tuple | None, dict] = (None, {})
         settings = self._observation_settings
@@ -563,7 +564,11 @@ class GraspStability(composer.Task):
             data.mocap_quat.tobytes(),
         )
         if self._outlook[0] != key:
-            positions, quaternions = self._wrist.future(self._slip_horizon)
+            if self._legacy_branch:  # the wrist one step ahead (see TaskConfig.slip_branch)
+                positions, quaternions = self._wrist.future(self._slip_horizon + 1)
+                positions, quaternions = positions[1:], quaternions[1:]
+            else:
+                positions, quaternions = self._wrist.future(self._slip_horizon)
             rows = self._predictor.branch(
                 data.ptr, np.array(data.ctrl), positions[:, None, :], quaternions[:, None, :]
             )
@@ -575,7 +580,7 @@ class GraspStability(composer.Task):
                 self._grasp_loss.max_displacement,
                 np.radians(self._grasp_loss.max_rotation_deg),
             )
-            history = np.array(self._history) if self._history else None
+            history = np.array(self._history) if self._history and not self._legacy_branch else None
             self._outlook = (key, {"rows": rows, "loss": loss, "history": history})
         cached = self._outlook[1]
         name = ("slip", detector)

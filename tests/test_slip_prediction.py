@@ -202,3 +202,32 @@ def test_warmstart_matters():
         if timestep.last():
             break
     assert any(differs)
+
+
+def test_legacy_branch_runs_the_wrist_one_step_ahead():
+    """``slip_branch='legacy'`` (the shipped policy's inputs): poses one step ahead, no past."""
+    outlooks = {}
+    for mode in ("exact", "legacy"):
+        env = suite.load(
+            "sphere_medium",
+            "stabilize_constant",
+            task_kwargs={"random": 0, "slip_horizon": HORIZON, "slip_branch": mode},
+        )
+        task = env.task
+        env.reset()
+        for _ in range(3):
+            env.step(task.initial_joint_forces)
+        physics = env.physics
+        pos, quat = task.wrist.future(HORIZON + 1)
+        ahead = task.slip_predictor.branch(
+            physics.data.ptr, np.array(physics.data.ctrl), pos[1:, None], quat[1:, None]
+        )
+        outlooks[mode] = task.slip_outlook(physics)
+        if mode == "legacy":
+            np.testing.assert_array_equal(outlooks[mode].rows, ahead)
+            # the detector reads the branch alone, without the live past
+            expected = time_to_slip(ahead, task.slip_predictor.columns, "thesis")
+            np.testing.assert_array_equal(outlooks[mode].time_to_slip, expected)
+    assert not np.array_equal(outlooks["exact"].rows, outlooks["legacy"].rows)
+    with pytest.raises(ValueError, match="slip_branch"):
+        suite.load("sphere_medium", "stabilize_constant", task_kwargs={"slip_branch": "ahead"})

@@ -101,11 +101,15 @@ class MocapWrist:
         target.mocap_quat = self._quaternions[0]
 
     def before_substep(self, physics: mjcf.Physics) -> None:
-        """Moves the target to the pose at the end of the coming substep.
+        """Moves the target to the trajectory's next pose.
 
         Writes ``mjData.mocap_pos``/``mocap_quat`` directly (a binding would
         mark the physics dirty and cost a forward pass at the next binding
-        write); the coming step's position stage reads them either way.
+        write). dm_control steps ``mj_step2`` then ``mj_step1``: the coming
+        step integrates with the position stage its previous ``mj_step1``
+        computed, with the previous target, and the pose written here enters
+        at the end of that step. The dynamics of the step from pose index i
+        therefore see pose i; ``future`` gives the poses as they see them.
         """
         self._index = min(self._index + 1, len(self._positions) - 1)
         data = physics.data
