@@ -332,23 +332,16 @@ class GraspStability(composer.Task):
         )
         # The object's pose in the wrist frame, as sensors, so that the slip
         # branch can apply the grasp-loss test to its rows.
-        self._pose_sensors = (
+        self._pose_sensors = tuple(
             arena.mjcf_model.sensor.add(
-                "framepos",
-                name="object_pos_in_wrist",
+                kind,
+                name=f"object_{kind[5:]}_in_wrist",
                 objtype="xbody",
                 objname=self._prop.body,
                 reftype="xbody",
                 refname=self._hand.root_body,
-            ),
-            arena.mjcf_model.sensor.add(
-                "framequat",
-                name="object_quat_in_wrist",
-                objtype="xbody",
-                objname=self._prop.body,
-                reftype="xbody",
-                refname=self._hand.root_body,
-            ),
+            )
+            for kind in ("framepos", "framequat")
         )
         physics_defaults.configure(arena.mjcf_model, physics_params)
         self.set_timesteps(

@@ -52,6 +52,8 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
+from grab_suite.observables.slip import check_positive
+
 __all__ = [
     "SlipTruth",
     "alarm_onsets",
@@ -82,10 +84,9 @@ class SlipTruth:
     timestep: float = 0.001
 
     def __post_init__(self) -> None:
-        for name in ("speed_threshold", "onset_window_s", "quiet_s", "tolerance_s", "timestep"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"SlipTruth.{name} must be positive, got {value!r}")
+        check_positive(
+            self, "speed_threshold", "onset_window_s", "quiet_s", "tolerance_s", "timestep"
+        )
         if not 1 <= self.onset_min_steps <= self.steps(self.onset_window_s):
             raise ValueError(
                 f"SlipTruth.onset_min_steps must be between 1 and the onset window's "

@@ -68,7 +68,7 @@ from grab_suite import fileio, physics_defaults
 from grab_suite.analysis.slip_metrics import SlipTruth, detector_scores, prediction_scores
 from grab_suite.data import Episode, load_episodes
 from grab_suite.observables.contacts import SlipSignals
-from grab_suite.observables.slip import DETECTORS, TactileDetectorConfig
+from grab_suite.observables.slip import DETECTORS, TactileDetectorConfig, check_positive
 from grab_suite.transfer import is_usable
 
 __all__ = [
@@ -107,10 +107,7 @@ class LossSettings:
     warn_ms: float = 50.0
 
     def __post_init__(self) -> None:
-        for name in ("loss_window_s", "give_way_deg", "warn_ms"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"LossSettings.{name} must be positive, got {value!r}")
+        check_positive(self, "loss_window_s", "give_way_deg", "warn_ms")
         if self.warn_ms >= self.loss_window_s * 1e3:
             raise ValueError(
                 f"LossSettings.warn_ms ({self.warn_ms}) must be below the loss window "

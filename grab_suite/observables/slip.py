@@ -44,6 +44,8 @@ object with that interface (``Detector``) can be given to the task too:
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
@@ -58,11 +60,24 @@ __all__ = [
     "SlipDetectorConfig",
     "SlipVelocityDetectorConfig",
     "TactileDetectorConfig",
+    "check_positive",
     "count_crossings",
     "crossing_frequency",
     "first_flag",
     "resolve_detector",
 ]
+
+
+def check_positive(config: object, *names: str, zero_ok: bool = False) -> None:
+    """Raises ValueError naming ``type(config).name`` unless each field is a finite
+    positive number (or zero, with ``zero_ok``)."""
+    for name in names:
+        value = getattr(config, name)
+        ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+        ok = ok and math.isfinite(value) and (value >= 0 if zero_ok else value > 0)
+        if not ok:
+            rule = ">= 0" if zero_ok else "positive"
+            raise ValueError(f"{type(config).__name__}.{name} must be {rule}, got {value!r}")
 
 
 @runtime_checkable
@@ -110,10 +125,7 @@ class SlipDetectorConfig:
     name: str = dataclasses.field(default="thesis", init=False)
 
     def __post_init__(self) -> None:
-        for name in ("window_s", "frequency_threshold_hz", "timestep"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"SlipDetectorConfig.{name} must be positive, got {value!r}")
+        check_positive(self, "window_s", "frequency_threshold_hz", "timestep")
         if self.window_s < 2 * self.timestep:
             raise ValueError("SlipDetectorConfig.window_s must span at least two samples")
 
@@ -173,14 +185,8 @@ class TactileDetectorConfig:
     name: str = dataclasses.field(default="tactile", init=False)
 
     def __post_init__(self) -> None:
-        for name in ("crossing_window_s", "drift_window_s", "timestep"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"TactileDetectorConfig.{name} must be positive, got {value!r}")
-        for name in ("drift_speed", "friction_share"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"TactileDetectorConfig.{name} must be >= 0, got {value!r}")
+        check_positive(self, "crossing_window_s", "drift_window_s", "timestep")
+        check_positive(self, "drift_speed", "friction_share", zero_ok=True)
         if int(self.min_crossings) != self.min_crossings or self.min_crossings < 1:
             raise ValueError(
                 f"TactileDetectorConfig.min_crossings must be a positive integer, "
@@ -243,12 +249,7 @@ class SlipVelocityDetectorConfig:
     name: str = dataclasses.field(default="slip_velocity", init=False)
 
     def __post_init__(self) -> None:
-        for name in ("speed_threshold", "window_s", "timestep"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(
-                    f"SlipVelocityDetectorConfig.{name} must be positive, got {value!r}"
-                )
+        check_positive(self, "speed_threshold", "window_s", "timestep")
         if int(self.min_steps) != self.min_steps or not 1 <= self.min_steps <= self.window_samples:
             raise ValueError(
                 f"SlipVelocityDetectorConfig.min_steps must be an integer from 1 to the "
