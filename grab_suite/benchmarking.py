@@ -7,8 +7,9 @@ loop leaves the mocap wrist where it is, ``env.step`` moves it every substep.
 ``noslip_cost`` compares raw ``mj_step`` on that model without and with the
 NoSlip solver as dm_control's composer arena and physics_defaults set it, in
 the same way. ``signal_cost`` compares the slip-aware step of the ``full``
-preset (thesis detector) with that of ``full_plus`` and the tactile detector
-(tangential forces, loss prediction), interleaved on the same episode.
+preset (thesis detector) with that of ``full_plus`` and the ``slip_velocity``
+detector (tangential forces, loss prediction), interleaved on the same
+episode.
 """
 
 from __future__ import annotations
@@ -282,7 +283,7 @@ class SignalCost:
 
     ``base`` is the task as registered (``full`` preset, ``thesis`` detector);
     ``plus`` adds ``task_kwargs`` (default: the ``full_plus`` preset with the
-    ``tactile`` detector) on the same episode and seed.
+    ``slip_velocity`` detector) on the same episode and seed.
     """
 
     domain: str
@@ -308,7 +309,7 @@ def signal_cost(
 ) -> SignalCost:
     """Times ``task`` as registered against it with ``plus_kwargs``, interleaved, best of each."""
     if plus_kwargs is None:
-        plus_kwargs = {"observation_settings": "full_plus", "slip_detector": "tactile"}
+        plus_kwargs = {"observation_settings": "full_plus", "slip_detector": "slip_velocity"}
     envs = [
         suite.load(
             domain,

@@ -143,7 +143,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     )
     c = signal_cost(args.domain, noslip.removesuffix("_noslip"), repeats=args.repeats)
     print(
-        f"slip signals full_plus + tactile against full + thesis ({c.task}): "
+        f"slip signals full_plus + slip_velocity against full + thesis ({c.task}): "
         f"{c.plus_env_steps_per_s:.0f}/{c.base_env_steps_per_s:.0f} env steps/s, "
         f"step time ratio {c.ratio:.3f} (goal <= 1.10)"
     )
