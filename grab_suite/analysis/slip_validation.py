@@ -67,7 +67,7 @@ from tqdm import tqdm
 from grab_suite import fileio, physics_defaults
 from grab_suite.analysis.slip_metrics import SlipTruth, detector_scores, prediction_scores
 from grab_suite.data import Episode, load_episodes
-from grab_suite.observables.contacts import SlipSignals
+from grab_suite.observables.contacts import SensorSignals, SlipSignals
 from grab_suite.observables.slip import DETECTORS, TactileDetectorConfig, check_positive
 from grab_suite.transfer import is_usable
 
@@ -151,7 +151,7 @@ class EpisodeTrace:
     displacement_m: np.ndarray
     rotation_deg: np.ndarray
     loss_step: int | None
-    signals: SlipSignals | None = None
+    signals: SlipSignals | SensorSignals | None = None
 
 
 def trace_episode(

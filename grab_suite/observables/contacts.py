@@ -29,6 +29,7 @@ validation, not an observation a hand could make.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 
 import mujoco
@@ -38,6 +39,7 @@ from dm_control import mjcf
 __all__ = [
     "DISTANCE_CUTOFF",
     "SegmentContacts",
+    "SensorSignals",
     "SignalColumns",
     "SlipSignals",
     "hand_object_normal_force",
@@ -250,40 +252,77 @@ class SignalColumns:
     object_linvel: int
     object_angvel: int
 
-    def signals(self, sensordata: np.ndarray) -> SlipSignals:
-        """``SlipSignals`` from (T, nsensordata) rows of ``sensordata``."""
-        rows = np.atleast_2d(np.asarray(sensordata, dtype=float))
-        contact = rows[:, self.contact[:, None] + np.arange(_CONTACT_VALUES)]  # (T, N, 7)
-        found = contact[..., 0] > 0
-        normal = np.where(found, contact[..., 1], 0.0)
-        tangential = np.hypot(contact[..., 2], contact[..., 3])
-        share = np.where(found, tangential / (self.friction * np.maximum(normal, 1e-12)), 0.0)
-        xpos = rows[:, self.segment_pos[:, None] + np.arange(3)]
-        quat = rows[:, self.segment_quat[:, None] + np.arange(4)]
-        point = contact[..., 4:7]
-        local = _rotate_inverse(quat, point - xpos)
+    def signals(self, sensordata: np.ndarray) -> SensorSignals:
+        """The ``SlipSignals`` fields of (T, nsensordata) rows, each computed when first read."""
+        return SensorSignals(self, sensordata)
 
-        def vector(adr: np.ndarray | int) -> np.ndarray:
-            return rows[:, np.asarray(adr)[..., None] + np.arange(3)]
 
-        segment_v = vector(self.segment_linvel) + np.cross(
-            vector(self.segment_angvel), point - xpos
+class SensorSignals:
+    """``SlipSignals`` read from rows of ``sensordata``, each field computed on first access.
+
+    A detector reads only what it needs (the thesis detector the distances
+    alone), so the other fields cost nothing. The fields are those of
+    ``SlipSignals``.
+    """
+
+    def __init__(self, columns: SignalColumns, sensordata: np.ndarray) -> None:
+        self._columns = columns
+        self._rows = np.atleast_2d(np.asarray(sensordata, dtype=float))
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def _vectors(self, adr: np.ndarray | int, size: int = 3) -> np.ndarray:
+        return self._rows[:, np.asarray(adr)[..., None] + np.arange(size)]
+
+    @functools.cached_property
+    def _contact(self) -> np.ndarray:
+        return self._vectors(self._columns.contact, _CONTACT_VALUES)  # (T, N, 10)
+
+    @functools.cached_property
+    def _from_segment(self) -> np.ndarray:
+        """(T, N, 3) contact position minus the segment's origin, in the world frame."""
+        return self._contact[..., 4:7] - self._vectors(self._columns.segment_pos)
+
+    @functools.cached_property
+    def distance(self) -> np.ndarray:
+        return self._rows[:, self._columns.distance]
+
+    @functools.cached_property
+    def in_contact(self) -> np.ndarray:
+        return self._contact[..., 0] > 0
+
+    @functools.cached_property
+    def normal_force(self) -> np.ndarray:
+        return np.where(self.in_contact, self._contact[..., 1], 0.0)
+
+    @functools.cached_property
+    def friction_share(self) -> np.ndarray:
+        tangential = np.hypot(self._contact[..., 2], self._contact[..., 3])
+        mu_normal = self._columns.friction * np.maximum(self.normal_force, 1e-12)
+        return np.where(self.in_contact, tangential / mu_normal, 0.0)
+
+    @functools.cached_property
+    def position(self) -> np.ndarray:
+        quat = self._vectors(self._columns.segment_quat, 4)
+        local = _rotate_inverse(quat, self._from_segment)
+        return np.where(self.in_contact[..., None], local, 0.0)
+
+    @functools.cached_property
+    def slip_speed(self) -> np.ndarray:
+        c = self._columns
+        point = self._contact[..., 4:7]
+        segment_v = self._vectors(c.segment_linvel) + np.cross(
+            self._vectors(c.segment_angvel), self._from_segment
         )
-        object_at = point - vector(self.object_pos)[:, None, :]
-        object_v = vector(self.object_linvel)[:, None, :] + np.cross(
-            vector(self.object_angvel)[:, None, :], object_at
+        object_at = point - self._vectors(c.object_pos)[:, None, :]
+        object_v = self._vectors(c.object_linvel)[:, None, :] + np.cross(
+            self._vectors(c.object_angvel)[:, None, :], object_at
         )
         relative = object_v - segment_v
-        n = contact[..., 7:10]
+        n = self._contact[..., 7:10]
         tangential = relative - np.sum(relative * n, axis=-1, keepdims=True) * n
-        return SlipSignals(
-            distance=rows[:, self.distance],
-            normal_force=normal,
-            friction_share=share,
-            position=np.where(found[..., None], local, 0.0),
-            in_contact=found,
-            slip_speed=np.where(found, np.linalg.norm(tangential, axis=-1), 0.0),
-        )
+        return np.where(self.in_contact, np.linalg.norm(tangential, axis=-1), 0.0)
 
 
 def _rotate_inverse(quat: np.ndarray, vec: np.ndarray) -> np.ndarray:
