@@ -95,6 +95,13 @@ class Detector(Protocol):
         """(T, N) bool, causal: row t depends on rows t - history_samples .. t."""
 
 
+def _trailing(cumulative: np.ndarray, window: int) -> np.ndarray:
+    """(T, N) what a cumulative count gained over the last ``window`` rows (all of it before)."""
+    before = np.zeros_like(cumulative)
+    before[window:] = cumulative[: max(0, len(cumulative) - window)]
+    return cumulative - before
+
+
 def _crossings(distance: np.ndarray) -> np.ndarray:
     """(T, N) cumulative contact-state changes up to each row (0 at the first)."""
     in_contact = np.asarray(distance) < 0.0
@@ -203,11 +210,8 @@ class TactileDetectorConfig:
     def flags(self, signals: SlipSignals) -> np.ndarray:
         distance = np.asarray(signals.distance, dtype=float)
         n = len(distance)
-        cumulative = _crossings(distance)
         w = self._samples(self.crossing_window_s)
-        before = np.zeros_like(cumulative)  # crossings up to w rows back (0 before the start)
-        before[w:] = cumulative[: max(0, n - w)]
-        chatter = cumulative - before >= self.min_crossings
+        chatter = _trailing(_crossings(distance), w) >= self.min_crossings
         k = self._samples(self.drift_window_s)
         sliding = np.zeros_like(chatter)
         if n > k:
@@ -268,11 +272,8 @@ class SlipVelocityDetectorConfig:
         sliding = (
             np.asarray(signals.in_contact) & (signals.slip_speed > self.speed_threshold)
         ).astype(int)
-        cumulative = np.cumsum(sliding, axis=0)
-        w = self.window_samples
-        before = np.zeros_like(cumulative)
-        before[w:] = cumulative[:-w] if len(cumulative) > w else before[w:]
-        return (cumulative - before >= self.min_steps) & np.asarray(signals.in_contact)
+        counts = _trailing(np.cumsum(sliding, axis=0), self.window_samples)
+        return (counts >= self.min_steps) & np.asarray(signals.in_contact)
 
 
 DETECTORS: dict[str, Detector] = {
