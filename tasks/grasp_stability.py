@@ -77,7 +77,7 @@ from grab_suite.observables.prediction import (
     time_to_loss,
     time_to_slip,
 )
-from grab_suite.observables.slip import Detector, resolve_detector
+from grab_suite.observables.slip import DETECTORS, Detector, resolve_detector
 from grab_suite.synthesis.stand_in import DEFAULT_GRIP_FRACTION
 
 __all__ = [
@@ -140,11 +140,6 @@ def _relative_pose_of_ids(
     xpos, xmat = physics.data.xpos, physics.data.xmat
     rw = xmat[wrist_id].reshape(3, 3)
     return rw.T @ (xpos[obj_id] - xpos[wrist_id]), rw.T @ xmat[obj_id].reshape(3, 3)
-
-
-# Complete sensordata rows of the live past the slip detectors may read (a
-# detector needs at most its window, 50 ms for ``thesis``).
-_HISTORY_ROWS = 64
 
 
 @dataclasses.dataclass(frozen=True)
@@ -354,9 +349,14 @@ class GraspStability(composer.Task):
         self._predictor: SlipPredictor | None = None
         self._outlook: tuple[tuple | None, dict] = (None, {})
         settings = self._observation_settings
-        self._tracks_history = settings.slip_prediction.enabled or settings.loss_prediction.enabled
+        # The legacy branch reads no live past (TaskConfig.slip_branch).
+        self._tracks_history = not self._legacy_branch and (
+            settings.slip_prediction.enabled or settings.loss_prediction.enabled
+        )
         self._recording = False
-        self._history: collections.deque[np.ndarray] = collections.deque(maxlen=_HISTORY_ROWS)
+        # Complete sensor rows of the live past, as many as a detector reads.
+        past = max(d.history_samples for d in (self._slip_detector, *DETECTORS.values()))
+        self._history: collections.deque[np.ndarray] = collections.deque(maxlen=past)
         self._pending_row = np.zeros(0)
         self._acc_columns = np.zeros(0, dtype=bool)
         self._columns: SignalColumns | None = None
@@ -397,7 +397,7 @@ class GraspStability(composer.Task):
             # time to the grasp loss the same branch predicts.
             "contact_tangential_force": observable.Generic(self._contact_tangential_forces),
             "loss_prediction": observable.Generic(
-                lambda physics: np.array([self._slip_outlook(physics).time_to_loss])
+                lambda physics: np.array([self.slip_outlook(physics).time_to_loss])
             ),
         }
         for obs in self._task_observables.values():
@@ -524,7 +524,7 @@ class GraspStability(composer.Task):
         return np.where(readings[:, 0] > 0, np.hypot(readings[:, 2], readings[:, 3]), 0.0)
 
     def _slip_prediction(self, physics: mjcf.Physics) -> np.ndarray:
-        return self._slip_outlook(physics).time_to_slip.copy()
+        return self.slip_outlook(physics).time_to_slip.copy()
 
     def slip_outlook(
         self, physics: mjcf.Physics, detector: str | Detector | None = None
@@ -533,12 +533,10 @@ class GraspStability(composer.Task):
 
         The branch is rolled out once per state and shared by every detector
         and by the ``slip_prediction`` and ``loss_prediction`` observables.
+        The live past a detector reads is kept for the task's detector and
+        the registered ones (``observables.DETECTORS``); a detector given
+        here that needs more reads what there is.
         """
-        return self._slip_outlook(physics, detector)
-
-    def _slip_outlook(
-        self, physics: mjcf.Physics, detector: str | Detector | None = None
-    ) -> SlipOutlook:
         detector = self._slip_detector if detector is None else resolve_detector(detector)
         if self._predictor is None or self._columns is None:
             return SlipOutlook(np.ones(len(self._contacts)), 1.0, np.zeros((0, 0)))
