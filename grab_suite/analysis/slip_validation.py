@@ -154,6 +154,13 @@ class EpisodeTrace:
     signals: SlipSignals | SensorSignals | None = None
 
 
+def _check_detectors(detectors: Sequence[str]) -> None:
+    unknown = [d for d in detectors if d not in DETECTORS]
+    if unknown or not detectors:
+        given = f"unknown slip detector(s) {unknown}" if unknown else "no slip detector given"
+        raise ValueError(f"{given}; valid: {', '.join(DETECTORS)}")
+
+
 def trace_episode(
     env: Any,
     episode_id: str,
@@ -168,6 +175,7 @@ def trace_episode(
     own object); its task's observations and detector do not matter, every
     detector of ``detectors`` reads the same branches.
     """
+    _check_detectors(detectors)
     task = env.task
     task.record_substeps(True)
     substeps = round(task.control_timestep / task.physics_timestep)
@@ -264,9 +272,7 @@ def run_traces(
       The traces, sorted by episode id.
     """
     detectors = tuple(dict.fromkeys(detectors))
-    unknown = [d for d in detectors if d not in DETECTORS]
-    if unknown or not detectors:
-        raise ValueError(f"unknown slip detector(s) {unknown}; valid: {', '.join(DETECTORS)}")
+    _check_detectors(detectors)
     if source is None or isinstance(source, (str, os.PathLike)):
         source = load_episodes(source, split=split)
     episodes = [e for e in source if is_usable(e) and e.transferred]
