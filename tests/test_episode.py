@@ -14,6 +14,7 @@ from grab_suite.data.episode import (
     Episode,
     EpisodeFormatError,
     assign_splits,
+    episode_differences,
     load_episode,
     load_episodes,
     read_objects,
@@ -86,6 +87,30 @@ def test_round_trip_is_exact_up_to_float32(tmp_path):
     assert stored(loaded) == loaded and stored(stored(episode)) == stored(episode)
     save_episode(tmp_path / "again.npz", loaded)
     assert (tmp_path / "again.npz").read_bytes() == path.read_bytes()
+
+
+def test_episode_differences_name_what_moved_beyond_rounding():
+    meta = {"seed": 0, "transfer": {"status": "ok", "forces": [0.5, 1.0], "reading": "adapted"}}
+    a = _transferred_episode(metadata=meta)
+    assert episode_differences(a, a) == []
+    # Rounding in the last bits is no difference; anything else is, named by field and key.
+    nudged = a.replace(initial_joint_forces=a.initial_joint_forces * (1 + 1e-12))
+    assert nudged != a and episode_differences(nudged, a) == []
+    moved = {**meta, "transfer": {**meta["transfer"], "forces": [0.5, 1.1], "reading": "reclosed"}}
+    other = a.replace(
+        object_pos=a.object_pos + [1e-3, 0, 0],
+        fingers_in_contact=[True, True, False, False, False],
+        metadata={**moved, "extra": 1},
+    )
+    assert episode_differences(other, a) == [
+        "fingers_in_contact",
+        "metadata.extra",
+        "metadata.transfer.forces[1]",
+        "metadata.transfer.reading",
+        "object_pos",
+    ]
+    shorter = a.replace(wrist_pos=a.wrist_pos[:-1], wrist_quat=a.wrist_quat[:-1])
+    assert episode_differences(shorter, a) == ["wrist_pos", "wrist_quat"]
 
 
 def test_float32_representable_episode_round_trips_unchanged(tmp_path):

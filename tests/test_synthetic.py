@@ -10,6 +10,7 @@ from scipy import stats
 
 from grab_suite.data import (
     embedded_episodes_dir,
+    episode_differences,
     episode_trajectory,
     load_episode,
     load_episodes,
@@ -40,16 +41,50 @@ def shipped():
     return load_episodes()
 
 
-def test_regenerated_sample_is_identical_to_shipped_files():
-    """The shipped set is `grab-suite synthesize --seed 0`: synthesis, a write, transfer."""
+def _regenerate_sample() -> list:
+    """`grab-suite synthesize --seed 0` on the sample: synthesis, a write, transfer."""
     episodes, failures = synthesize_episodes(SyntheticConfig(), only=SAMPLE, progress=False)
     assert not failures
     # What transfer sees is the episode as written (float32 wrist samples).
-    episodes = transfer_episodes([stored(e) for e in episodes], progress=False)
+    return transfer_episodes([stored(e) for e in episodes], progress=False)
+
+
+def test_synthesis_is_deterministic():
+    """The same seed gives the same episodes, bit for bit, on one machine."""
+    assert _regenerate_sample() == _regenerate_sample()
+
+
+def test_regenerated_sample_is_the_shipped_jobs():
+    """The shipped set is `grab-suite synthesize --seed 0`, as far as a CPU can reproduce it.
+
+    On the machine that made the files the sample regenerates bit for bit. On
+    a CPU whose NumPy, OpenBLAS or Clarabel kernels round differently, the
+    1 s stand checks in synthesis and transfer amplify the last bits: grasp
+    forces differ beyond 1e-6 and an accept/reject decision can go the other
+    way, giving another draw of the same job (docs/data.md, "Reproducing
+    the set"). What no CPU changes is asserted here: the jobs, the subjects'
+    hands, the transfer outcome, and every field but the simulated ones.
+    """
     directory = embedded_episodes_dir()
-    for episode in episodes:
+    for episode in _regenerate_sample():
         path = os.path.join(directory, "episodes", f"{episode.id}.npz")
-        assert load_episode(path) == episode, episode.id
+        shipped = load_episode(path)
+        if episode == shipped:
+            continue
+        for key in ("id", "subject", "object_name", "intent", "source", "frame_rate"):
+            assert getattr(episode, key) == getattr(shipped, key), (episode.id, key)
+        assert episode.transfer_key == shipped.transfer_key, episode.id
+        np.testing.assert_allclose(episode.skeleton.keypoints, shipped.skeleton.keypoints)
+        np.testing.assert_allclose(episode.skeleton.radii, shipped.skeleton.radii)
+        for key in ("seed", "gender", "hand_length_mm", "hand_breadth_mm", "speed_factor"):
+            assert episode.metadata[key] == shipped.metadata[key], (episode.id, key)
+        assert is_usable(episode) == is_usable(shipped), episode.id
+        differences = episode_differences(episode, shipped)
+        simulated = {"corrected_qpos", "initial_joint_forces", "object_pos", "object_quat"}
+        if "metadata.grasp_type" not in differences:  # the same draw
+            assert {d for d in differences if not d.startswith("metadata.transfer.")} <= (
+                simulated | {"initial_qpos", "fit_error_mm"}
+            ), (episode.id, differences)
 
 
 def test_shipped_set_covers_objects_intents_subjects(shipped):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from grab_suite import physics_defaults, suite
-from grab_suite.data import load_episodes, write_episode_dir
+from grab_suite.data import episode_differences, load_episodes, write_episode_dir
 from grab_suite.scene import GraspScene
 from grab_suite.transfer import (
     TransferConfig,
@@ -176,7 +176,9 @@ def test_a_reused_scene_transfers_as_a_fresh_one():
     # transfer_episodes compiles one scene per hand and object and resets it
     # for each episode of the pair; an episode's transfer must not depend on
     # what the scene did before. The shipped transfers were made in fresh
-    # scenes, so both orders must also give the shipped files back.
+    # scenes; on the machine that made them both orders give the files back
+    # bit for bit, and on any CPU the outcome is theirs (to rounding where
+    # the stand check reaches the same reading).
     from grab_suite.transfer import pipeline
 
     episodes = sorted(
@@ -192,4 +194,9 @@ def test_a_reused_scene_transfers_as_a_fresh_one():
     pipeline._SCENES.clear()
     alone = transfer_episodes(pair[-1:], progress=False)
     assert together[-1] == alone[0]
-    assert together == pair
+    for new, shipped in zip(together, pair):
+        if new != shipped:
+            assert is_usable(new) == is_usable(shipped), new.id
+            info, was = new.metadata["transfer"], shipped.metadata["transfer"]
+            if info.get("reading") == was.get("reading"):
+                assert not episode_differences(new, shipped, rtol=1e-6), new.id

@@ -54,6 +54,7 @@ __all__ = [
     "EpisodeFormatError",
     "assign_splits",
     "embedded_episodes_dir",
+    "episode_differences",
     "is_file_name",
     "is_object_name",
     "load_episode",
@@ -302,6 +303,58 @@ def _fields(ep: Episode) -> dict[str, np.ndarray]:
     out["fingers_in_contact"] = ep.fingers_in_contact
     out["metadata"] = np.array(json.dumps(ep.metadata, sort_keys=True))
     return out
+
+
+def episode_differences(
+    a: Episode, b: Episode, *, rtol: float = 1e-6, atol: float = 1e-9
+) -> list[str]:
+    """The fields in which two episodes differ by more than rounding.
+
+    ``==`` compares bit for bit, which holds for episodes made on one machine.
+    The same code on another CPU rounds differently in its last bits (NumPy,
+    OpenBLAS and PyTorch pick their kernels by instruction set), and a
+    simulated check can amplify that; this compares numbers to ``rtol`` /
+    ``atol`` (as ``numpy.isclose``) and everything else exactly, metadata key
+    by key (``metadata.transfer.max_force_error``, say).
+
+    Returns:
+      The differing field names, sorted; empty when the episodes agree.
+    """
+    out: list[str] = []
+
+    def compare(key: str, x: Any, y: Any) -> None:
+        if isinstance(x, Mapping) and isinstance(y, Mapping):
+            for k in sorted(set(x) | set(y)):
+                if k not in x or k not in y:
+                    out.append(f"{key}.{k}")
+                else:
+                    compare(f"{key}.{k}", x[k], y[k])
+        elif isinstance(x, (list, tuple)) and isinstance(y, (list, tuple)):
+            if len(x) != len(y):
+                out.append(key)
+            for i, (u, v) in enumerate(zip(x, y)):
+                compare(f"{key}[{i}]", u, v)
+        elif isinstance(x, (str, bool, type(None))) or isinstance(y, (str, bool, type(None))):
+            if type(x) is not type(y) or x != y:
+                out.append(key)
+        else:
+            x, y = np.asarray(x), np.asarray(y)
+            if x.shape != y.shape:
+                out.append(key)
+            elif x.dtype.kind in "fc" or y.dtype.kind in "fc":
+                if not np.allclose(x, y, rtol=rtol, atol=atol, equal_nan=True):
+                    out.append(key)
+            elif not np.array_equal(x, y):
+                out.append(key)
+
+    fa, fb = _fields(a), _fields(b)
+    fa["metadata"], fb["metadata"] = a.metadata, b.metadata  # key by key, not as JSON
+    for key in sorted(set(fa) | set(fb)):
+        if key not in fa or key not in fb:
+            out.append(key)
+        else:
+            compare(key, fa[key], fb[key])
+    return sorted(out)
 
 
 # Format 2: the dtype each numeric array is stored in, and why.
