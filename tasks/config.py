@@ -17,6 +17,7 @@ import numpy as np
 from grab_suite import physics_defaults
 from grab_suite.observables import Detector, SlipDetectorConfig, resolve_detector
 from grab_suite.observables import presets as obs_presets
+from grab_suite.observables.prediction import PredictionConfig, resolve_prediction
 
 __all__ = [
     "ACTION_MODES",
@@ -101,6 +102,11 @@ class TaskConfig:
         3.9; ``tactile``; ``slip_velocity``; see
         ``grab_suite.observables.slip``), or a detector object (e.g. a
         ``TactileDetectorConfig`` with other parameters); stored resolved.
+      slip_prediction: How often and how finely the branch is made: a
+        preset name (``PREDICTION_PRESETS``: ``exact``, the full branch at
+        every control step, thesis Sec. 3.9; ``early_stop``; ``fast``) or a
+        ``PredictionConfig``; stored resolved. docs/tasks.md gives each
+        preset's measured agreement with ``exact`` and its cost.
       slip_branch: ``exact``: the branch is the live simulation's future
         (the wrist poses the live loop applies, the detector reading the
         branch after the live recent past). ``legacy``: the branch of earlier
@@ -118,8 +124,10 @@ class TaskConfig:
     physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT
     slip_detector: str | Detector = SlipDetectorConfig()
     slip_branch: str = "exact"
+    slip_prediction: str | PredictionConfig = "exact"
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "slip_prediction", resolve_prediction(self.slip_prediction))
         if self.slip_branch not in SLIP_BRANCHES:
             raise ValueError(
                 f"unknown slip_branch {self.slip_branch!r}; valid: {', '.join(SLIP_BRANCHES)}"
@@ -153,6 +161,12 @@ class TaskConfig:
                 f"({MAX_SLIP_HORIZON * timestep:g} s), got {h}"
             )
         object.__setattr__(self, "slip_horizon", int(h))
+        factor = self.slip_prediction.timestep_factor
+        if 2 * factor > h:
+            raise ValueError(
+                f"slip_prediction {self.slip_prediction.name!r}: timestep_factor {factor} needs "
+                f"a slip_horizon of at least {2 * factor} steps, got {h}"
+            )
         object.__setattr__(self, "control_timestep", float(dt))
 
     @property

@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 
 import mujoco
 import numpy as np
@@ -72,9 +72,9 @@ from grab_suite.observables.contacts import (
     solve_constraint_forces,
 )
 from grab_suite.observables.prediction import (
+    PredictionSchedule,
     SlipPredictor,
     grasp_motion,
-    time_to_loss,
     time_to_slip,
 )
 from grab_suite.observables.slip import DETECTORS, Detector, resolve_detector
@@ -85,6 +85,7 @@ __all__ = [
     "DEFAULT_CONTROL_TIMESTEP",
     "DEFAULT_SLIP_HORIZON",
     "REWARDS",
+    "BranchInputs",
     "GraspLoss",
     "GraspStability",
     "HandsBySubject",
@@ -157,6 +158,28 @@ class SlipOutlook:
     time_to_slip: np.ndarray
     time_to_loss: float
     rows: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class BranchInputs:
+    """The inputs of one state's slip branch (``GraspStability.branch_inputs``).
+
+    Attributes:
+      data: The live ``MjData`` (a branch leaves it untouched).
+      ctrl: (nu,) the joint forces the branch holds.
+      mocap_pos, mocap_quat: (H, 1, 3) and (H, 1, 4) the wrist poses ahead.
+      history: (L, nsensordata) complete rows of the live past, or None.
+      index: Physics steps since the episode's start.
+      lost: Rows -> (K,) bool, the task's grasp-loss test on branch rows.
+    """
+
+    data: mujoco.MjData
+    ctrl: np.ndarray
+    mocap_pos: np.ndarray
+    mocap_quat: np.ndarray
+    history: np.ndarray | None
+    index: int
+    lost: Callable[[np.ndarray], np.ndarray]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -278,6 +301,7 @@ class GraspStability(composer.Task):
         self._config = config
         physics_params = config.physics_params
         n_sub = config.control_substeps
+        self._n_substeps = n_sub
         episodes = list(episodes)
         if not episodes:
             raise ValueError("GraspStability needs at least one episode")
@@ -346,8 +370,12 @@ class GraspStability(composer.Task):
         self._slip_horizon = config.slip_horizon
         self._slip_detector = config.slip_detector
         self._legacy_branch = config.slip_branch == "legacy"
+        self._prediction = config.slip_prediction
         self._predictor: SlipPredictor | None = None
+        self._exact_predictor: SlipPredictor | None = None  # other detectors' full branch
+        self._live_model: mujoco.MjModel | None = None
         self._outlook: tuple[tuple | None, dict] = (None, {})
+        self._schedule: PredictionSchedule | None = None
         settings = self._observation_settings
         # The legacy branch reads no live past (TaskConfig.slip_branch).
         self._tracks_history = not self._legacy_branch and (
@@ -555,29 +583,93 @@ class GraspStability(composer.Task):
             data.mocap_quat.tobytes(),
         )
         if self._outlook[0] != key:
-            if self._legacy_branch:  # the wrist one step ahead (see TaskConfig.slip_branch)
-                positions, quaternions = self._wrist.future(self._slip_horizon + 1)
-                positions, quaternions = positions[1:], quaternions[1:]
-            else:
-                positions, quaternions = self._wrist.future(self._slip_horizon)
-            rows = self._predictor.branch(
-                data.ptr, np.array(data.ctrl), positions[:, None, :], quaternions[:, None, :]
-            )
-            pos_adr, quat_adr = self._pose_columns
-            loss = time_to_loss(
-                rows[:, pos_adr],
-                rows[:, quat_adr],
-                *self._initial_pose_reading,
-                self._grasp_loss.max_displacement,
-                np.radians(self._grasp_loss.max_rotation_deg),
-            )
-            history = np.array(self._history) if self._history and not self._legacy_branch else None
-            self._outlook = (key, {"rows": rows, "loss": loss, "history": history})
+            self._outlook = (key, self._new_outlook(data))
         cached = self._outlook[1]
         name = ("slip", detector)
         if name not in cached:
-            cached[name] = time_to_slip(cached["rows"], self._columns, detector, cached["history"])
+            if detector == self._slip_detector:
+                cached[name] = cached["time_to_slip"]
+            else:  # another detector reads this state's full branch, made once
+                if "full_rows" not in cached:
+                    cached["full_rows"] = self._full_branch(data)
+                cached[name] = time_to_slip(
+                    cached["full_rows"], self._columns, detector, cached["history"]
+                )
         return SlipOutlook(cached[name].copy(), cached["loss"], cached["rows"])
+
+    def branch_inputs(self, physics: mjcf.Physics) -> BranchInputs:
+        """What the task's slip branch of the current state is made from.
+
+        For measuring other prediction settings on the live state
+        (``grab_suite.analysis.prediction_fidelity``): pass these to a
+        ``PredictionSchedule.outlook``.
+        """
+        history = np.array(self._history) if self._history and not self._legacy_branch else None
+        positions, quaternions = self._branch_poses()
+        return BranchInputs(
+            data=physics.data.ptr,
+            ctrl=np.array(physics.data.ctrl),
+            mocap_pos=positions,
+            mocap_quat=quaternions,
+            history=history,
+            index=self._wrist.index,
+            lost=self._lost_rows,
+        )
+
+    def _branch_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._legacy_branch:  # the wrist one step ahead (see TaskConfig.slip_branch)
+            positions, quaternions = self._wrist.future(self._slip_horizon + 1)
+            positions, quaternions = positions[1:], quaternions[1:]
+        else:
+            positions, quaternions = self._wrist.future(self._slip_horizon)
+        return positions[:, None, :], quaternions[:, None, :]
+
+    def _full_branch(self, data) -> np.ndarray:
+        """The exact branch of this state (rows at the physics timestep)."""
+        if self._prediction.timestep_factor == 1:
+            predictor = self._predictor
+        else:
+            if self._exact_predictor is None:
+                self._exact_predictor = SlipPredictor(
+                    self._live_model,
+                    self._columns,
+                    horizon=self._slip_horizon,
+                    detector=self._slip_detector,
+                )
+            predictor = self._exact_predictor
+        return predictor.branch(data.ptr, np.array(data.ctrl), *self._branch_poses())
+
+    def _lost_rows(self, rows: np.ndarray) -> np.ndarray:
+        pos_adr, quat_adr = self._pose_columns
+        displacement, rotation = grasp_motion(
+            rows[:, pos_adr], rows[:, quat_adr], *self._initial_pose_reading
+        )
+        loss = self._grasp_loss
+        return (displacement > loss.max_displacement) | (
+            rotation > np.radians(loss.max_rotation_deg)
+        )
+
+    def _new_outlook(self, data) -> dict:
+        """The task detector's times and the loss time of this state, as PredictionConfig says."""
+        history = np.array(self._history) if self._history and not self._legacy_branch else None
+        outlook = self._schedule.outlook(
+            data.ptr,
+            np.array(data.ctrl),
+            *self._branch_poses(),
+            history,
+            index=self._wrist.index,
+            lost=self._lost_rows,
+            need_loss=self._observation_settings.loss_prediction.enabled,
+        )
+        out = {
+            "rows": outlook.rows,
+            "time_to_slip": outlook.time_to_slip,
+            "loss": outlook.time_to_loss,
+            "history": history,
+        }
+        if self._prediction.exact:  # the full branch: other detectors read it too
+            out["full_rows"] = outlook.rows
+        return out
 
     # -- Recording ------------------------------------------------------------
 
@@ -742,8 +834,15 @@ class GraspStability(composer.Task):
             model.sensor_adr[quat_sensor] + np.arange(4),
         )
         self._predictor = SlipPredictor(
-            model, self._columns, horizon=self._slip_horizon, detector=self._slip_detector
+            model,
+            self._columns,
+            horizon=self._slip_horizon,
+            detector=self._slip_detector,
+            timestep_factor=self._prediction.timestep_factor,
         )
+        self._schedule = PredictionSchedule(self._predictor, self._prediction, self._n_substeps)
+        self._exact_predictor = None
+        self._live_model = model
 
     def initialize_episode(
         self, physics: mjcf.Physics, random_state: np.random.RandomState
@@ -770,6 +869,8 @@ class GraspStability(composer.Task):
         self._diverged = False
         self._force_cache = (float("nan"), 0.0)  # the model may be the last episode's
         self._outlook = (None, {})
+        if self._schedule is not None:
+            self._schedule.reset()
         sensordata = physics.data.sensordata
         self._initial_pose_reading = (
             np.array(sensordata[self._pose_columns[0]]),

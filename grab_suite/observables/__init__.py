@@ -2,9 +2,15 @@
 
 ``contacts`` (sensors and contact forces), ``slip`` (the slip
 detectors), ``prediction`` (branching the simulation) and ``presets`` (which
-observables a task enables) are submodules; the detectors are re-exported here.
+observables a task enables) are submodules; the detectors and the prediction
+settings are re-exported here.
 """
 
+from grab_suite.observables.prediction import (
+    PREDICTION_PRESETS,
+    PredictionConfig,
+    resolve_prediction,
+)
 from grab_suite.observables.slip import (
     DETECTORS,
     Detector,
@@ -19,7 +25,9 @@ from grab_suite.observables.slip import (
 
 __all__ = [
     "DETECTORS",
+    "PREDICTION_PRESETS",
     "Detector",
+    "PredictionConfig",
     "SlipDetector",
     "SlipDetectorConfig",
     "SlipVelocityDetectorConfig",
@@ -27,4 +35,5 @@ __all__ = [
     "count_crossings",
     "crossing_frequency",
     "resolve_detector",
+    "resolve_prediction",
 ]

@@ -21,9 +21,28 @@ slip of a segment is the first flagged row over ``horizon``, 1 when none is.
 
 The fast path is ``mujoco.rollout`` (C++); ``reference_branch`` is the plain
 ``mj_step`` loop it is checked against, bit for bit.
+
+A branch costs about as much as ``horizon`` live physics steps, so a
+slip-aware control step costs several plain ones. ``PredictionConfig`` says
+how much of that to spend (``PREDICTION_PRESETS``; docs/tasks.md has the
+fidelity of each measured against ``exact``):
+
+- exact savings: the branch is rolled out in chunks and stops once every
+  segment in contact has slipped or the grasp is lost (``early_stop``), and
+  no branch is made while no segment touches the object
+  (``skip_without_contact``);
+- approximations: a branch every ``every`` control steps, the times carried
+  forward less the time elapsed in between; a branch ``timestep_factor``
+  times coarser than the live physics.
 """
 
 from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import numbers
+from collections.abc import Callable, Mapping
 
 import mujoco
 import numpy as np
@@ -32,7 +51,114 @@ from mujoco import rollout
 from grab_suite.observables.contacts import SignalColumns
 from grab_suite.observables.slip import Detector, first_flag, resolve_detector
 
-__all__ = ["SlipPredictor", "grasp_motion", "time_to_loss", "time_to_slip"]
+__all__ = [
+    "PREDICTION_PRESETS",
+    "BranchOutlook",
+    "PredictionConfig",
+    "PredictionSchedule",
+    "SlipPredictor",
+    "grasp_motion",
+    "resolve_prediction",
+    "time_to_loss",
+    "time_to_slip",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class PredictionConfig:
+    """How often and how finely the slip branch is made.
+
+    Attributes:
+      name: A label for tables and metrics.
+      every: Control steps from one branch to the next. In between, each
+        predicted time is the last branch's less the time elapsed since (a
+        time already passed reads 0, "none within the horizon" stays 1).
+        1: a branch at every control step (thesis Sec. 3.9).
+      timestep_factor: The branch's timestep over the live physics timestep
+        (a whole number): the branch takes ``horizon / timestep_factor``
+        steps of a copy of the model, and the detector reads it at that
+        period. 1: the live timestep.
+      early_stop: Roll the branch out ``chunk_steps`` at a time and stop once
+        every segment in contact at the present has a detected slip, or the
+        branch's grasp is lost; a segment not in contact then reads "none".
+      chunk_steps: Branch steps per chunk with ``early_stop``.
+      skip_without_contact: Make no branch while no segment touches the
+        object: every time reads "none" (the loss prediction, where it is
+        observed, still branches).
+    """
+
+    name: str = "custom"
+    every: int = 1
+    timestep_factor: int = 1
+    early_stop: bool = False
+    chunk_steps: int = 20
+    skip_without_contact: bool = False
+
+    def __post_init__(self) -> None:
+        for field in ("every", "timestep_factor", "chunk_steps"):
+            value = getattr(self, field)
+            if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < 1:
+                raise ValueError(
+                    f"PredictionConfig.{field} must be a whole number >= 1, got {value!r}"
+                )
+            object.__setattr__(self, field, int(value))
+        for field in ("early_stop", "skip_without_contact"):
+            if not isinstance(getattr(self, field), bool):
+                raise ValueError(
+                    f"PredictionConfig.{field} must be True or False, got {getattr(self, field)!r}"
+                )
+
+    @property
+    def exact(self) -> bool:
+        """Whether every prediction equals the full per-step branch's."""
+        return (
+            self.every == 1
+            and self.timestep_factor == 1
+            and not self.early_stop
+            and not (self.skip_without_contact)
+        )
+
+
+# The measured fidelity of each preset against ``exact`` is in docs/tasks.md
+# ("Prediction cost and fidelity").
+PREDICTION_PRESETS: Mapping[str, PredictionConfig] = {
+    # The thesis's branch: the full horizon at every control step.
+    "exact": PredictionConfig("exact"),
+    # The exact savings only.
+    "early_stop": PredictionConfig("early_stop", early_stop=True, skip_without_contact=True),
+}
+
+
+def resolve_prediction(spec: str | PredictionConfig) -> PredictionConfig:
+    """A ``PredictionConfig`` from itself or a preset name (ValueError naming the presets)."""
+    if isinstance(spec, PredictionConfig):
+        return spec
+    if isinstance(spec, str) and spec in PREDICTION_PRESETS:
+        return PREDICTION_PRESETS[spec]
+    raise ValueError(
+        f"unknown slip prediction {spec!r}; valid: {', '.join(PREDICTION_PRESETS)} "
+        "or a PredictionConfig"
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class BranchOutlook:
+    """What one branch predicts.
+
+    Attributes:
+      rows: (K, nsensordata) the rows rolled out, row 0 the present: K is the
+        horizon over ``timestep_factor``, or fewer where the branch stopped
+        early.
+      time_to_slip: (N,) normalised time to the first detected slip per
+        segment, 1 if none.
+      time_to_loss: Normalised time to the first lost row, 1 if none (or not
+        asked for).
+    """
+
+    rows: np.ndarray
+    time_to_slip: np.ndarray
+    time_to_loss: float
+
 
 _CONTROL_SPEC = (
     mujoco.mjtState.mjSTATE_CTRL
@@ -110,8 +236,13 @@ class SlipPredictor:
     Args:
       model: The compiled model.
       columns: Where the segments' sensors are in its ``sensordata``.
-      horizon: Steps to roll out (physics timesteps).
+      horizon: Physics timesteps to look ahead.
       detector: The slip detector applied to the branch (or its name).
+      timestep_factor: Branch timestep over ``model``'s (``PredictionConfig``):
+        above 1 the branch runs on a copy of the model with the coarser
+        timestep, ``ceil(horizon / timestep_factor)`` steps, and the
+        detector reads it at that period (a detector dataclass with a
+        ``timestep`` field).
     """
 
     def __init__(
@@ -121,23 +252,56 @@ class SlipPredictor:
         *,
         horizon: int = 100,
         detector: str | Detector = "thesis",
+        timestep_factor: int = 1,
     ) -> None:
         if horizon < 2:
             raise ValueError(f"horizon must be at least 2 steps, got {horizon}")
+        if timestep_factor < 1 or 2 * timestep_factor > horizon:
+            raise ValueError(
+                f"timestep_factor must be from 1 to half the horizon ({horizon // 2}), "
+                f"got {timestep_factor}"
+            )
+        detector = resolve_detector(detector)
+        self._factor = int(timestep_factor)
+        if self._factor > 1:
+            if not dataclasses.is_dataclass(detector) or not hasattr(detector, "timestep"):
+                raise ValueError(
+                    f"a coarser branch needs a detector dataclass with a timestep field, got "
+                    f"{type(detector).__name__}"
+                )
+            detector = dataclasses.replace(detector, timestep=detector.timestep * self._factor)
+            model = copy.copy(model)
+            model.opt.timestep = model.opt.timestep * self._factor
         self._model = model
-        self._detector = resolve_detector(detector)
+        self._detector = detector
         self._horizon = horizon
+        self._steps = math.ceil(horizon / self._factor)
         self._columns = columns
         self._scratch = mujoco.MjData(model)
         self._state = np.empty(mujoco.mj_stateSize(model, _STATE_SPEC))
         ncontrol = mujoco.mj_stateSize(model, _CONTROL_SPEC)
-        self._control = np.empty((1, horizon, ncontrol))
-        self._out_state = np.empty((1, horizon, mujoco.mj_stateSize(model, _STATE_SPEC)))
-        self._out_sensors = np.empty((1, horizon, model.nsensordata))
+        self._control = np.empty((1, self._steps, ncontrol))
+        self._out_state = np.empty((1, self._steps, mujoco.mj_stateSize(model, _STATE_SPEC)))
+        self._out_sensors = np.empty((1, self._steps, model.nsensordata))
 
     @property
     def horizon(self) -> int:
+        """Physics timesteps looked ahead."""
         return self._horizon
+
+    @property
+    def steps(self) -> int:
+        """Branch steps: the horizon over ``timestep_factor``, rounded up."""
+        return self._steps
+
+    @property
+    def timestep_factor(self) -> int:
+        return self._factor
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        """The model the branch runs on (a coarser copy where ``timestep_factor`` > 1)."""
+        return self._model
 
     @property
     def detector(self) -> Detector:
@@ -156,10 +320,16 @@ class SlipPredictor:
     def _controls(
         self, ctrl: np.ndarray, mocap_pos: np.ndarray, mocap_quat: np.ndarray
     ) -> np.ndarray:
-        """(H, ncontrol) control rows in mjtState order: ctrl, mocap_pos, mocap_quat."""
-        h, nu = self._horizon, self._model.nu
-        mocap_pos = np.asarray(mocap_pos, dtype=float).reshape(h, -1)
-        mocap_quat = np.asarray(mocap_quat, dtype=float).reshape(h, -1)
+        """(steps, ncontrol) control rows in mjtState order: ctrl, mocap_pos, mocap_quat.
+
+        The mocap poses are given per physics timestep (H of them); a coarser
+        branch takes the pose at the start of each of its steps.
+        """
+        h, nu = self._steps, self._model.nu
+        mocap_pos = np.asarray(mocap_pos, dtype=float).reshape(self._horizon, -1)
+        mocap_quat = np.asarray(mocap_quat, dtype=float).reshape(self._horizon, -1)
+        if self._factor > 1:
+            mocap_pos, mocap_quat = mocap_pos[:: self._factor], mocap_quat[:: self._factor]
         return np.hstack(
             [np.broadcast_to(np.asarray(ctrl, dtype=float), (h, nu)), mocap_pos, mocap_quat]
         )
@@ -167,7 +337,7 @@ class SlipPredictor:
     def branch(
         self, data: mujoco.MjData, ctrl: np.ndarray, mocap_pos: np.ndarray, mocap_quat: np.ndarray
     ) -> np.ndarray:
-        """Fast path: (H, nsensordata) rows from ``mujoco.rollout``; ``data`` is untouched.
+        """Fast path: (steps, nsensordata) rows from ``mujoco.rollout``; ``data`` is untouched.
 
         Args (shapes): ctrl (nu,), held; mocap_pos [H] x nmocap x 3 and
         mocap_quat [H] x nmocap x 4, the mocap pose applied before each step.
@@ -193,10 +363,11 @@ class SlipPredictor:
         scratch = mujoco.MjData(self._model)
         mujoco.mj_getState(self._model, data, self._state, _STATE_SPEC)
         mujoco.mj_setState(self._model, scratch, self._state, _STATE_SPEC)
+        scratch.time = data.time
         scratch.qacc_warmstart[:] = data.qacc_warmstart
         controls = self._controls(ctrl, mocap_pos, mocap_quat)
-        out = np.empty((self._horizon, self._model.nsensordata))
-        for k in range(self._horizon):
+        out = np.empty((self._steps, self._model.nsensordata))
+        for k in range(self._steps):
             mujoco.mj_setState(self._model, scratch, controls[k], _CONTROL_SPEC)
             mujoco.mj_step(self._model, scratch)
             out[k] = scratch.sensordata
@@ -223,5 +394,178 @@ class SlipPredictor:
         history: np.ndarray | None = None,
     ) -> np.ndarray:
         """(N,) normalised time to predicted slip per segment (1 = none within H)."""
-        rows = self.branch(data, ctrl, mocap_pos, mocap_quat)
-        return time_to_slip(rows, self._columns, self._detector, history)
+        return self.outlook(data, ctrl, mocap_pos, mocap_quat, history).time_to_slip
+
+    def _coarse_history(self, history: np.ndarray | None) -> np.ndarray | None:
+        """The live past at the branch's period: rows f, 2f, ... steps before the present."""
+        if history is None or self._factor == 1 or len(history) < self._factor:
+            return history if self._factor == 1 else None
+        return history[len(history) - self._factor :: -self._factor][::-1]
+
+    def outlook(
+        self,
+        data: mujoco.MjData,
+        ctrl: np.ndarray,
+        mocap_pos: np.ndarray,
+        mocap_quat: np.ndarray,
+        history: np.ndarray | None = None,
+        *,
+        lost: Callable[[np.ndarray], np.ndarray] | None = None,
+        early_stop: bool = False,
+        chunk_steps: int = 20,
+        need_loss: bool = True,
+    ) -> BranchOutlook:
+        """The branch of ``data``'s state, read by the detector and a grasp-loss test.
+
+        Args:
+          data: The live state (untouched).
+          ctrl, mocap_pos, mocap_quat: As for ``branch``.
+          history: (L, nsensordata) complete rows of the live past at the
+            physics timestep, oldest first.
+          lost: Rows -> (K,) bool, whether the grasp counts as lost at each
+            row; None: no loss prediction (``time_to_loss`` 1).
+          early_stop: Roll out ``chunk_steps`` at a time and stop once every
+            segment in contact now (negative distance) has a detected slip
+            and, where ``need_loss``, the loss is found; or once the grasp is
+            lost.
+          need_loss: Whether the loss time must be found before a stop on slip.
+        """
+        detector, columns, steps = self._detector, self._columns, self._steps
+        history = self._coarse_history(history)
+        past = 0
+        if history is not None and detector.history_samples:
+            past = min(len(history), detector.history_samples)
+        context = history[len(history) - past :] if past else np.zeros((0, self._model.nsensordata))
+        mujoco.mj_getState(self._model, data, self._state, _STATE_SPEC)
+        self._control[0] = self._controls(ctrl, mocap_pos, mocap_quat)
+        chunk = chunk_steps if early_stop else steps
+        touching = np.asarray(data.sensordata)[columns.distance] < 0.0
+        first = np.full(len(columns.distance), steps)
+        loss_at = steps
+        warmstart = data.qacc_warmstart[None].copy()
+        start = 0
+        keep = detector.history_samples + 1  # rows a flag can depend on, and one more
+        while start < steps:
+            end = min(start + chunk, steps)
+            rollout.rollout(
+                self._model,
+                self._scratch,
+                self._state[None],
+                self._control[:, start:end],
+                control_spec=_CONTROL_SPEC,
+                initial_warmstart=warmstart,
+                state=self._out_state[:, start:end],
+                sensordata=self._out_sensors[:, start:end],
+            )
+            rows = self._out_sensors[0, start:end]
+            window = np.vstack([context[len(context) - keep :] if start else context, rows])
+            flags = np.asarray(detector.flags(columns.signals(window)), dtype=bool)[-len(rows) :]
+            found = flags.any(axis=0) & (first == steps)
+            first[found] = start + flags[:, found].argmax(axis=0)
+            if lost is not None and loss_at == steps:
+                gone = np.asarray(lost(rows), dtype=bool)
+                if gone.any():
+                    loss_at = start + int(gone.argmax())
+            start = end
+            if start >= steps:
+                break
+            context = window
+            slipped = bool(np.all(first[touching] < steps))
+            if loss_at < steps or (slipped and (lost is None or not need_loss)):
+                break
+            mujoco.mj_getState(self._model, self._scratch, self._state, _STATE_SPEC)
+            warmstart = self._scratch.qacc_warmstart[None].copy()
+        # Physics timesteps over the horizon, as first_flag divides them.
+        times = np.where(first < steps, np.minimum(first * self._factor / self._horizon, 1.0), 1.0)
+        loss = min(loss_at * self._factor / self._horizon, 1.0) if loss_at < steps else 1.0
+        return BranchOutlook(self._out_sensors[0, :start].copy(), times, float(loss))
+
+
+class PredictionSchedule:
+    """A ``PredictionConfig`` applied to one live simulation: when to branch, what to carry.
+
+    Args:
+      predictor: Makes the branches (its ``timestep_factor`` is the config's).
+      config: The prediction settings.
+      substeps: Physics steps per control step.
+    """
+
+    def __init__(self, predictor: SlipPredictor, config: PredictionConfig, substeps: int) -> None:
+        if predictor.timestep_factor != config.timestep_factor:
+            raise ValueError(
+                f"the predictor's timestep_factor {predictor.timestep_factor} is not the "
+                f"config's {config.timestep_factor}"
+            )
+        self._predictor = predictor
+        self._config = config
+        self._substeps = int(substeps)
+        self._carried: tuple[int, np.ndarray, int] | None = None
+        self.branches = 0  # branches made since the last reset
+
+    @property
+    def config(self) -> PredictionConfig:
+        return self._config
+
+    @property
+    def predictor(self) -> SlipPredictor:
+        return self._predictor
+
+    def reset(self) -> None:
+        """Forgets the last branch (a new episode)."""
+        self._carried = None
+        self.branches = 0
+
+    def outlook(
+        self,
+        data: mujoco.MjData,
+        ctrl: np.ndarray,
+        mocap_pos: np.ndarray,
+        mocap_quat: np.ndarray,
+        history: np.ndarray | None,
+        *,
+        index: int,
+        lost: Callable[[np.ndarray], np.ndarray] | None,
+        need_loss: bool,
+    ) -> BranchOutlook:
+        """The prediction at physics step ``index`` of the episode (arguments of ``outlook``).
+
+        Between branches (``every`` > 1) the rows are empty and the times are
+        the last branch's less the physics steps elapsed.
+        """
+        config, horizon = self._config, self._predictor.horizon
+        carried = self._carried
+        if (
+            config.every > 1
+            and carried is not None
+            and 0 <= index - carried[0] < config.every * self._substeps
+        ):
+            elapsed = index - carried[0]
+            steps, loss_steps = carried[1], carried[2]
+            slip = np.where(steps < horizon, np.maximum(steps - elapsed, 0) / horizon, 1.0)
+            loss = max(loss_steps - elapsed, 0) / horizon if loss_steps < horizon else 1.0
+            return BranchOutlook(np.zeros((0, 0)), slip, float(loss))
+        columns = self._predictor.columns
+        touching = np.asarray(data.sensordata)[columns.distance] < 0.0
+        if config.skip_without_contact and not touching.any() and not need_loss:
+            result = BranchOutlook(np.zeros((0, 0)), np.ones(len(touching)), 1.0)
+        else:
+            self.branches += 1
+            result = self._predictor.outlook(
+                data,
+                ctrl,
+                mocap_pos,
+                mocap_quat,
+                history,
+                lost=lost,
+                early_stop=config.early_stop,
+                chunk_steps=config.chunk_steps,
+                need_loss=need_loss,
+            )
+        if config.every > 1:
+            # Times in physics steps (multiples of 1 / horizon, rounded back).
+            self._carried = (
+                int(index),
+                np.round(result.time_to_slip * horizon),
+                round(result.time_to_loss * horizon),
+            )
+        return result
