@@ -16,22 +16,40 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import logging
+import math
 import time
+from collections.abc import Callable, Sequence
+from typing import Any
 
+import dm_env
 import mujoco
 import numpy as np
+import torch
 from dm_control import composer
 
 from grab_suite import physics_defaults, suite
+from grab_suite.agents.ppo import distributed
+from grab_suite.agents.ppo.acting import POLICY_VARIABLES, Batch, LocalCollector
+from grab_suite.agents.ppo.config import PPOConfig
+from grab_suite.agents.ppo.learning import PPOLearner
+from grab_suite.agents.ppo.networks import make_networks
+
+_log = logging.getLogger(__name__)
 
 __all__ = [
     "NoslipCost",
     "PredictionCost",
     "SignalCost",
+    "SlipStepCost",
     "StepThroughput",
+    "ThreadSpeedup",
+    "collection_throughput",
     "noslip_cost",
     "prediction_cost",
+    "prediction_thread_speedup",
     "signal_cost",
+    "slip_step_cost",
     "step_throughput",
 ]
 
@@ -63,6 +81,7 @@ def step_throughput(
     repeats: int = 3,
     seed: int = 0,
     environment: str = "grasp",
+    task_kwargs: dict | None = None,
 ) -> StepThroughput:
     """Measures raw physics and env.step throughput on one task's model.
 
@@ -74,11 +93,12 @@ def step_throughput(
       n_steps: Control steps per timed run.
       repeats: Timed runs of each kind, interleaved; the best of each is kept.
       seed: Task seed.
+      task_kwargs: More task options (``slip_prediction``, say).
     """
     env = suite.load(
         domain,
         task,
-        task_kwargs={"random": seed},
+        task_kwargs={"random": seed, **(task_kwargs or {})},
         environment_kwargs={"time_limit": float("inf")},
     )
     if environment == "composer":
@@ -334,3 +354,275 @@ def signal_cost(
     for env in envs:
         env.close()
     return SignalCost(domain, task, dict(plus_kwargs), 1.0 / best[0], 1.0 / best[1])
+
+
+def collection_throughput(
+    env_factory: Callable[[], dm_env.Environment],
+    config: PPOConfig,
+    workers_list: Sequence[int] = (1, 2),
+    batches: int = 2,
+    *,
+    ray_address: str | None = None,
+    worker_cpus: float = 1.0,
+    torch_threads: int | None = 1,
+) -> list[dict[str, Any]]:
+    """Environment steps per second of collection, locally and on Ray, side by side.
+
+    For the local collector and then a `RayCollector` with each of ``workers_list``
+    workers, runs ``batches`` iterations of a training loop (collect batch i with a fresh
+    learner's variables, then `PPOLearner.learn` on it), timing collection and learning
+    separately. Every collector starts from the same learner initialisation, so its
+    batches should equal the local ones (``identical_to_local``). A local Ray instance
+    is started (`start_local_ray`, with ``ceil(max(workers_list) * worker_cpus)`` CPUs,
+    and shut down at the end) unless Ray is already initialised or ``ray_address``
+    names a cluster to join.
+
+    Args:
+      env_factory, config: as for `RayCollector`.
+      workers_list: the Ray worker counts to measure (each >= 1).
+      batches: batches per collector.
+      ray_address: a cluster to join instead of a local Ray instance.
+      worker_cpus: Ray CPUs reserved per worker.
+      torch_threads: torch intra-op threads of this process (restored afterwards) and
+        of the workers; None leaves them alone.
+
+    Returns:
+      One row per collector: ``collector`` ("local" or "ray"), ``workers`` (0 for
+      local), ``num_envs``, ``batch_size``, ``batches``, ``setup_s`` (making the
+      collector: environments, and Ray workers), ``collect_s`` (per batch, mean),
+      ``env_steps_per_s`` (collection only), ``learn_s`` (learner update per batch,
+      mean), ``train_steps_per_s`` (collection and learning: what a training run
+      makes per second), ``worker_s_max`` (the slowest worker's collection time per
+      batch, mean; NaN for local) and ``identical_to_local``.
+
+    Raises:
+      ValueError: a worker count below 1.
+    """
+    if any(workers < 1 for workers in workers_list):
+        raise ValueError(f"workers_list must hold positive worker counts, got {workers_list}")
+    ray_started = False
+    if workers_list:
+        num_cpus = max(1, math.ceil(max(workers_list) * worker_cpus))
+        ray_started = distributed._init_ray(ray_address, num_cpus, None)
+    threads = torch.get_num_threads()
+    if torch_threads is not None:
+        torch.set_num_threads(torch_threads)
+    rows: list[dict[str, Any]] = []
+    reference: list[Batch] = []
+    try:
+        for workers in (0, *workers_list):
+            began = time.perf_counter()
+            if workers == 0:
+                collector: Any = LocalCollector(env_factory, config)
+            else:
+                collector = distributed.RayCollector(
+                    env_factory,
+                    config,
+                    num_workers=workers,
+                    ray_address=ray_address,
+                    worker_cpus=worker_cpus,
+                    torch_threads=torch_threads,
+                )
+            setup = time.perf_counter() - began
+            learner = PPOLearner(make_networks(collector.environment_spec, config), config)
+            collect_times, learn_times, worker_times = [], [], []
+            identical = True
+            try:
+                for index in range(batches):
+                    (variables,) = learner.get_variables([POLICY_VARIABLES])
+                    began = time.perf_counter()
+                    batch = collector.collect(variables, index)
+                    collect_times.append(time.perf_counter() - began)
+                    if isinstance(collector, distributed.RayCollector):
+                        worker_times.append(max(collector.worker_times_s))
+                    began = time.perf_counter()
+                    learner.learn(batch)
+                    learn_times.append(time.perf_counter() - began)
+                    if workers == 0:
+                        reference.append(batch)
+                    else:
+                        identical = identical and distributed._batches_equal(
+                            batch, reference[index]
+                        )
+            finally:
+                collector.close()
+            rows.append(
+                {
+                    "collector": "local" if workers == 0 else "ray",
+                    "workers": workers,
+                    "num_envs": config.num_envs,
+                    "batch_size": config.batch_size,
+                    "batches": batches,
+                    "setup_s": setup,
+                    "collect_s": float(np.mean(collect_times)),
+                    "env_steps_per_s": config.batch_size * batches / sum(collect_times),
+                    "learn_s": float(np.mean(learn_times)),
+                    "train_steps_per_s": config.batch_size
+                    * batches
+                    / (sum(collect_times) + sum(learn_times)),
+                    "worker_s_max": float(np.mean(worker_times)) if worker_times else math.nan,
+                    "identical_to_local": identical,
+                }
+            )
+            _log.info("collection throughput: %s", rows[-1])
+    finally:
+        torch.set_num_threads(threads)
+        if ray_started:
+            distributed._import_ray().shutdown()
+    return rows
+
+
+@dataclasses.dataclass(frozen=True)
+class SlipStepCost:
+    """Env steps per second of a slip-aware task against its no-slip twin, on the same episodes.
+
+    ``prediction`` is the task's ``slip_prediction`` preset.
+    """
+
+    prediction: str
+    episodes: int
+    noslip_steps_per_s: float
+    slip_steps_per_s: float
+
+    @property
+    def ratio(self) -> float:
+        """A slip-aware control step's time over a no-slip one's."""
+        return self.noslip_steps_per_s / self.slip_steps_per_s
+
+
+def slip_step_cost(
+    domain: str = "all",
+    *,
+    predictions: Sequence[str] = ("fast", "exact"),
+    n_episodes: int = 6,
+    split: str = "test",
+    max_steps: int = 300,
+) -> list[SlipStepCost]:
+    """Times ``stabilize_constant`` (each preset) against ``stabilize_constant_noslip``.
+
+    The first ``n_episodes`` usable episodes of ``split`` (one in every
+    ``len / n_episodes``, by id) are replayed under the constant-force
+    baseline in every environment in turn, episode by episode, up to
+    ``max_steps`` control steps each; only steps are timed, not resets.
+    """
+    from grab_suite.data import load_episodes
+    from grab_suite.transfer import is_usable
+
+    usable = sorted(
+        (e for e in load_episodes(split=split) if is_usable(e) and e.transferred),
+        key=lambda e: e.id,
+    )
+    if domain != "all":
+        usable = [e for e in usable if e.object_name == domain]
+    episodes = usable[:: max(1, len(usable) // n_episodes)][:n_episodes]
+    if not episodes:
+        raise ValueError(f"no usable {domain} episodes in split {split!r}")
+    kinds = [("noslip", "stabilize_constant_noslip", "exact")] + [
+        (name, "stabilize_constant", name) for name in predictions
+    ]
+    envs = {
+        name: suite.load(
+            domain,
+            task,
+            task_kwargs={"episodes": episodes, "random": 0, "slip_prediction": preset},
+            environment_kwargs={"time_limit": float("inf")},
+        )
+        for name, task, preset in kinds
+    }
+    elapsed = dict.fromkeys(envs, 0.0)
+    steps = dict.fromkeys(envs, 0)
+    try:
+        for episode in episodes:
+            for name, env in envs.items():
+                env.task.select_episode(episode.id)
+                env.reset()
+                action = np.asarray(env.task.initial_joint_forces, dtype=np.float64)
+                t0 = time.perf_counter()
+                for _ in range(max_steps):
+                    steps[name] += 1
+                    if env.step(action).last():
+                        break
+                elapsed[name] += time.perf_counter() - t0
+    finally:
+        for env in envs.values():
+            env.close()
+    rate = {name: steps[name] / elapsed[name] for name in envs}
+    return [SlipStepCost(name, len(episodes), rate["noslip"], rate[name]) for name in predictions]
+
+
+@dataclasses.dataclass(frozen=True)
+class ThreadSpeedup:
+    """One batched branch call over ``n_states`` states on 1 thread and on ``threads``."""
+
+    n_states: int
+    threads: int
+    one_thread_s: float
+    threaded_s: float
+
+    @property
+    def ratio(self) -> float:
+        """How many times faster the call runs on ``threads`` threads."""
+        return self.one_thread_s / self.threaded_s
+
+
+def prediction_thread_speedup(
+    domain: str = "all", *, n_states: int = 8, threads: int = 2, repeats: int = 5
+) -> ThreadSpeedup:
+    """Times ``BranchBatcher``'s one rollout call over ``n_states`` live states, 1 thread vs N.
+
+    The states are the first control steps of ``n_states`` episodes of the
+    domain (each with its own hand), branched ``slip_horizon`` steps ahead
+    with the ``exact`` preset; best of ``repeats`` for each thread count,
+    interleaved.
+    """
+    from grab_suite.observables.batching import BranchBatcher, _Job
+    from grab_suite.observables.prediction import _CONTROL_SPEC, _STATE_SPEC
+
+    env = suite.load(
+        domain, "stabilize_constant", task_kwargs={"random": 0, "slip_prediction": "exact"}
+    )
+    jobs = []
+    try:
+        for _ in range(n_states):
+            env.reset()
+            env.step(env.task.initial_joint_forces)
+            task, physics = env.task, env.physics
+            model = copy.copy(physics.model.ptr)
+            inputs = task.branch_inputs(physics)
+            predictor = task.slip_predictor
+            state = np.empty(mujoco.mj_stateSize(model, _STATE_SPEC))
+            mujoco.mj_getState(model, physics.data.ptr, state, _STATE_SPEC)
+            control = predictor._controls(inputs.ctrl, inputs.mocap_pos, inputs.mocap_quat)
+            jobs.append(
+                (model, state, control, np.array(physics.data.qacc_warmstart), len(control))
+            )
+    finally:
+        env.close()
+
+    def make_jobs() -> list[_Job]:
+        return [
+            _Job(
+                model,
+                state,
+                control,
+                warm,
+                int(_CONTROL_SPEC),
+                np.empty((n, len(state))),
+                np.empty((n, model.nsensordata)),
+            )
+            for model, state, control, warm, n in jobs
+        ]
+
+    best = {1: math.inf, threads: math.inf}
+    batchers = {count: BranchBatcher(count) for count in best}
+    try:
+        for _ in range(repeats):
+            for count, batcher in batchers.items():
+                pending = make_jobs()
+                t0 = time.perf_counter()
+                batcher._run(pending)
+                best[count] = min(best[count], time.perf_counter() - t0)
+    finally:
+        for batcher in batchers.values():
+            batcher.close()
+    return ThreadSpeedup(n_states, threads, best[1], best[threads])

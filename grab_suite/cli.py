@@ -459,7 +459,7 @@ def _config_item(text: str) -> tuple[str, object]:
 
 
 # The train flags that choose a run's task and config (RunSpec fields); defaults in RunSpec.
-_SPEC_FLAGS = ("config", "domain", "task", "action_space", "slip_horizon")
+_SPEC_FLAGS = ("config", "domain", "task", "action_space", "slip_horizon", "slip_prediction")
 
 
 def _flag(name: str, value: object) -> str:
@@ -529,6 +529,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from grab_suite.observables.prediction import PREDICTION_PRESETS
+
     parser = argparse.ArgumentParser(prog="grab-suite", description=__doc__)
     parser.add_argument(
         "-v", "--verbose", action="store_true", help="log progress details (DEBUG level)"
@@ -749,6 +751,12 @@ def _parser() -> argparse.ArgumentParser:
         help="default by config",
     )
     p.add_argument("--slip-horizon", type=_positive, default=None, help="physics steps (100)")
+    p.add_argument(
+        "--slip-prediction",
+        choices=sorted(PREDICTION_PRESETS),
+        default=None,
+        help="how the slip branch is made (fast; exact is the thesis's every-step branch)",
+    )
     p.add_argument(
         "--set",
         action="append",

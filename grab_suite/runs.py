@@ -39,6 +39,7 @@ from grab_suite.agents.ppo import (
 )
 from grab_suite.agents.ppo.training import check_run_dir, read_config
 from grab_suite.agents.ppo.training import train as ppo_train
+from grab_suite.observables import resolve_prediction
 from grab_suite.tasks import DEFAULT_SLIP_HORIZON
 from grab_suite.wrappers import FingerGripAction, ReflexGripAction
 
@@ -74,6 +75,9 @@ class RunSpec:
       config: PPO config name (``thesis``, ``improved``, ``quick``).
       slip_branch: The task's ``slip_branch`` (``TaskConfig``): ``exact``,
         or ``legacy`` for a policy trained before the branch was exact.
+      slip_prediction: The task's ``slip_prediction`` preset (``TaskConfig``).
+        A run file without it was trained before the presets existed, with
+        what is now ``exact``, and loads so.
     """
 
     domain: str = "all"
@@ -84,8 +88,10 @@ class RunSpec:
     slip_horizon: int = DEFAULT_SLIP_HORIZON
     config: str = "improved"
     slip_branch: str = "exact"
+    slip_prediction: str = "fast"
 
     def __post_init__(self) -> None:
+        resolve_prediction(self.slip_prediction)  # ValueError naming the presets
         if self.action_space not in ACTION_SPACES:
             raise ValueError(
                 f"unknown action_space {self.action_space!r}; valid: {', '.join(ACTION_SPACES)}"
@@ -116,6 +122,7 @@ def make_env(spec: RunSpec, *, split: str | None = None, seed: int = 0, **task_k
             "action_mode": spec.action_mode,
             "slip_horizon": spec.slip_horizon,
             "slip_branch": spec.slip_branch,
+            "slip_prediction": spec.slip_prediction,
             **task_kwargs,
         },
     )
@@ -131,7 +138,10 @@ def wrapper_for(spec: RunSpec) -> Callable[[dm_env.Environment], dm_env.Environm
 def load_run_spec(run: str | os.PathLike[str]) -> RunSpec:
     path = Path(run) / _RUN_FILE
     try:
-        return RunSpec(**json.loads(path.read_text()))
+        fields = json.loads(path.read_text())
+        if isinstance(fields, dict):  # written before the presets: the exact branch
+            fields.setdefault("slip_prediction", "exact")
+        return RunSpec(**fields)
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: not a grab_suite run (no {_RUN_FILE})") from None
     except (TypeError, ValueError) as error:
@@ -290,7 +300,11 @@ def run_controller(
         "task": spec.task,
         "wrap": wrapper_for(spec),
         "action_mode": spec.action_mode,
-        "task_kwargs": {"slip_horizon": spec.slip_horizon, "slip_branch": spec.slip_branch},
+        "task_kwargs": {
+            "slip_horizon": spec.slip_horizon,
+            "slip_branch": spec.slip_branch,
+            "slip_prediction": spec.slip_prediction,
+        },
     }
 
 

@@ -104,9 +104,9 @@ class TaskConfig:
         ``TactileDetectorConfig`` with other parameters); stored resolved.
       slip_prediction: How often and how finely the branch is made: a
         preset name (``PREDICTION_PRESETS``: ``exact``, the full branch at
-        every control step, thesis Sec. 3.9; ``early_stop``; ``fast``) or a
-        ``PredictionConfig``; stored resolved. docs/tasks.md gives each
-        preset's measured agreement with ``exact`` and its cost.
+        every control step, thesis Sec. 3.9; ``early_stop``; ``fast``, the
+        default) or a ``PredictionConfig``; stored resolved. docs/tasks.md
+        gives each preset's measured agreement with ``exact`` and its cost.
       slip_branch: ``exact``: the branch is the live simulation's future
         (the wrist poses the live loop applies, the detector reading the
         branch after the live recent past). ``legacy``: the branch of earlier
@@ -124,7 +124,7 @@ class TaskConfig:
     physics_params: physics_defaults.PhysicsParameters = physics_defaults.DEFAULT
     slip_detector: str | Detector = SlipDetectorConfig()
     slip_branch: str = "exact"
-    slip_prediction: str | PredictionConfig = "exact"
+    slip_prediction: str | PredictionConfig = "fast"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "slip_prediction", resolve_prediction(self.slip_prediction))

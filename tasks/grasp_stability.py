@@ -44,6 +44,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -374,6 +375,7 @@ class GraspStability(composer.Task):
         self._predictor: SlipPredictor | None = None
         self._exact_predictor: SlipPredictor | None = None  # other detectors' full branch
         self._live_model: mujoco.MjModel | None = None
+        self._batcher: Any = None
         self._outlook: tuple[tuple | None, dict] = (None, {})
         self._schedule: PredictionSchedule | None = None
         settings = self._observation_settings
@@ -597,6 +599,17 @@ class GraspStability(composer.Task):
                 )
         return SlipOutlook(cached[name].copy(), cached["loss"], cached["rows"])
 
+    def share_branches(self, batcher: Any) -> None:
+        """Makes this task's slip branches through ``batcher`` (a ``BranchBatcher``; None: alone).
+
+        Environments stepped with ``grab_suite.observables.batching.step_together``
+        then make their branches as one ``mujoco.rollout`` call.
+        """
+        self._batcher = batcher
+        for predictor in (self._predictor, self._exact_predictor):
+            if predictor is not None:
+                predictor.batcher = batcher
+
     def branch_inputs(self, physics: mjcf.Physics) -> BranchInputs:
         """What the task's slip branch of the current state is made from.
 
@@ -636,6 +649,7 @@ class GraspStability(composer.Task):
                     horizon=self._slip_horizon,
                     detector=self._slip_detector,
                 )
+                self._exact_predictor.batcher = self._batcher
             predictor = self._exact_predictor
         return predictor.branch(data.ptr, np.array(data.ctrl), *self._branch_poses())
 
@@ -733,7 +747,7 @@ class GraspStability(composer.Task):
         # Solved once per physics state (keyed on time), then cached.
         time = float(physics.data.time)
         if self._force_cache[0] != time:
-            solve_constraint_forces(physics)
+            solve_constraint_forces(physics, noslip=False)  # normal forces only
             force = hand_object_normal_force(physics, self._hand_geom_ids, self._object_geom_ids)
             self._force_cache = (time, force)
         return self._force_cache[1]
@@ -840,6 +854,7 @@ class GraspStability(composer.Task):
             detector=self._slip_detector,
             timestep_factor=self._prediction.timestep_factor,
         )
+        self._predictor.batcher = self._batcher
         self._schedule = PredictionSchedule(self._predictor, self._prediction, self._n_substeps)
         self._exact_predictor = None
         self._live_model = model
@@ -944,15 +959,16 @@ class GraspStability(composer.Task):
         self._wrist.before_substep(physics)
 
     def _divergence_warnings(self, physics: mjcf.Physics) -> np.ndarray:
-        return np.array([physics.data.warning[w].number for w in _DIVERGENCE_WARNINGS])
+        warning = physics.data.ptr.warning
+        return np.array([warning[w].number for w in _DIVERGENCE_WARNINGS])
 
     def _check_divergence(self, physics: mjcf.Physics) -> bool:
         # New MuJoCo instability warnings since the reset (MuJoCo has then
         # reset the state itself), or a non-finite state it did not catch.
         if np.any(self._divergence_warnings(physics) > self._warnings_at_reset):
             return True
-        d = physics.data
-        return not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))
+        d = physics.data.ptr
+        return not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all())
 
     def after_step(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         if self._diverged or self._check_divergence(physics):

@@ -31,6 +31,7 @@ from grab_suite import suite  # noqa: E402
 from grab_suite.agents import ppo  # noqa: E402
 from grab_suite.agents.ppo import distributed  # noqa: E402
 from grab_suite.agents.ppo.distributed import _batches_equal, start_local_ray  # noqa: E402
+from grab_suite.benchmarking import collection_throughput  # noqa: E402
 
 # Ray's workers cannot import this test module by name: its classes travel by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -199,7 +200,7 @@ def test_make_collector_and_validation():
     with pytest.raises(ValueError, match="max_restarts"):
         ppo.RayCollector(factory, CONFIG, num_workers=2, max_restarts=-1)
     with pytest.raises(ValueError, match="workers_list"):
-        ppo.collection_throughput(factory, CONFIG, workers_list=(0,))
+        collection_throughput(factory, CONFIG, workers_list=(0,))
     for key in ("address", "_node_ip_address", "include_dashboard", "dashboard_host"):
         with pytest.raises(ValueError, match=f"may not set {key}: .* 127.0.0.1 only"):
             start_local_ray(1, {key: "0.0.0.0"})
@@ -414,7 +415,7 @@ def test_workers_that_cannot_be_placed_raise(ray_instance):
 @pytest.mark.slow
 def test_collection_throughput(ray_instance):
     config = dataclasses.replace(CONFIG, batch_size=64)
-    rows = ppo.collection_throughput(
+    rows = collection_throughput(
         GraspEnv, config, workers_list=(1,), batches=1, worker_cpus=WORKER_CPUS
     )
     assert ray.is_initialized()  # it used the module's instance and left it running

@@ -12,6 +12,10 @@ and coarse model). Two figures per setting and controller:
 - **time error**: the mean absolute difference of their times to slip (ms),
   over the segment-steps on which both predict a slip.
 
+Most segment-steps predict no slip under either, so the agreement is also
+given over the segment-steps on which either predicts a slip
+(``slip_agreement``: both over either).
+
 The cost is the setting's prediction time per control step, over the exact
 branch's, measured on the same states in the same process.
 """
@@ -52,19 +56,19 @@ CONTROLLERS = ("baseline", "reflex")
 # What is measured by default: the presets, and a grid of the approximations.
 DEFAULT_OPTIONS: Mapping[str, PredictionConfig] = {
     "early_stop": resolve_prediction("early_stop"),
-    "every_2": PredictionConfig("every_2", every=2, early_stop=True, skip_without_contact=True),
-    "every_3": PredictionConfig("every_3", every=3, early_stop=True, skip_without_contact=True),
-    "every_4": PredictionConfig("every_4", every=4, early_stop=True, skip_without_contact=True),
-    "timestep_x2": PredictionConfig(
-        "timestep_x2", timestep_factor=2, early_stop=True, skip_without_contact=True
-    ),
-    "timestep_x2_every_2": PredictionConfig(
-        "timestep_x2_every_2",
-        every=2,
-        timestep_factor=2,
-        early_stop=True,
-        skip_without_contact=True,
-    ),
+    **{
+        f"every_{k}": PredictionConfig(f"every_{k}", every=k, skip_without_contact=True)
+        for k in (2, 3, 4, 6)
+    },
+    "timestep_x2": PredictionConfig("timestep_x2", timestep_factor=2, skip_without_contact=True),
+    "timestep_x4": PredictionConfig("timestep_x4", timestep_factor=4, skip_without_contact=True),
+    **{
+        f"timestep_x2_every_{k}": PredictionConfig(
+            f"timestep_x2_every_{k}", every=k, timestep_factor=2, skip_without_contact=True
+        )
+        for k in (2, 3, 4)
+    },
+    "fast": resolve_prediction("fast"),
 }
 
 
@@ -99,6 +103,7 @@ class FidelityRow:
     option: str
     controller: str
     agreement: float
+    slip_agreement: float
     time_error_ms: float
     cost_ratio: float
     branches_per_step: float
@@ -321,6 +326,7 @@ def fidelity_table(traces: Sequence[OptionTrace]) -> list[FidelityRow]:
                     option=name,
                     controller=controller,
                     agreement=float(np.mean(slips == exact_slips)),
+                    slip_agreement=float(both.sum() / max(1, (slips | exact_slips).sum())),
                     time_error_ms=float(error.mean()) if error.size else 0.0,
                     cost_ratio=sum(t.option_s[name] for t in mine) / exact_s,
                     branches_per_step=sum(t.branches[name] for t in mine) / steps,

@@ -236,7 +236,12 @@ def _run_group(
     env = suite.load(
         episodes[0].object_name,
         "stabilize_constant_noslip",
-        task_kwargs={"episodes": episodes, "random": 0, "physics_params": params},
+        task_kwargs={
+            "episodes": episodes,
+            "random": 0,
+            "physics_params": params,
+            "slip_prediction": "exact",  # the signal itself, not a cheaper schedule of it
+        },
     )
     try:
         return [trace_episode(env, e.id, detectors, keep_signals=keep_signals) for e in episodes]

@@ -368,7 +368,7 @@ def sliding_speeds(
     return speeds
 
 
-def solve_constraint_forces(physics: mjcf.Physics) -> None:
+def solve_constraint_forces(physics: mjcf.Physics, *, noslip: bool = True) -> None:
     """Makes ``efc_force`` match the current contacts.
 
     dm_control's ``Physics.step`` runs ``mj_step2`` then ``mj_step1``: after a
@@ -377,29 +377,62 @@ def solve_constraint_forces(physics: mjcf.Physics) -> None:
     mismatched forces. This runs the rest of the forward pass on the current
     state (actuation, acceleration, constraint solve). It does not touch
     ``qacc_warmstart``, so the next step is unchanged.
+
+    Args:
+      physics: The physics to solve.
+      noslip: Whether to run MuJoCo's NoSlip post-solver too. It changes only
+        the friction rows of elliptic-cone contacts, so without it their
+        normal forces are the same bit for bit at about half the cost
+        (``tests/test_contacts.py``); with pyramidal cones it is always run,
+        since there every row mixes normal and friction force. The model's
+        ``noslip_iterations`` is set to 0 for the solve and restored.
     """
     m, d = physics.model.ptr, physics.data.ptr
     mujoco.mj_fwdActuation(m, d)
     mujoco.mj_fwdAcceleration(m, d)
-    mujoco.mj_fwdConstraint(m, d)
+    iterations = m.opt.noslip_iterations
+    if noslip or not iterations or m.opt.cone != mujoco.mjtCone.mjCONE_ELLIPTIC:
+        mujoco.mj_fwdConstraint(m, d)
+        return
+    m.opt.noslip_iterations = 0
+    try:
+        mujoco.mj_fwdConstraint(m, d)
+    finally:
+        m.opt.noslip_iterations = iterations
 
 
 def hand_object_normal_force(
     physics: mjcf.Physics, hand_geom_ids: np.ndarray, object_geom_id: int | Sequence[int]
 ) -> float:
-    """Total normal force (N) of all hand-object contacts, from ``mj_contactForce``.
+    """Total normal force (N) of all hand-object contacts, as ``mj_contactForce`` gives them.
 
     ``object_geom_id`` is the object's geom, or its convex pieces' geoms.
     Reads the constraint forces as they are; call ``solve_constraint_forces``
-    first after a dm_control step.
+    first after a dm_control step. With elliptic cones a contact's normal
+    force is the first row of its constraint block, read for all contacts at
+    once; the sum runs in contact order, as a loop over ``mj_contactForce``
+    would add them.
     """
-    objects = {int(g) for g in np.atleast_1d(object_geom_id)}  # set lookups in the loop
+    m, d = physics.model.ptr, physics.data.ptr
+    n = d.ncon
+    if not n:
+        return 0.0
+    is_object = np.zeros(m.ngeom, dtype=bool)
+    is_object[np.asarray(object_geom_id, dtype=int)] = True
+    is_hand = np.zeros(m.ngeom, dtype=bool)
+    is_hand[np.asarray(hand_geom_ids, dtype=int)] = True
+    contacts = d.contact
+    g1, g2 = contacts.geom1, contacts.geom2
+    address = contacts.efc_address
+    pair = (is_object[g1] & is_hand[g2]) | (is_object[g2] & is_hand[g1])
+    pair &= address >= 0  # contacts in the margin but not in the solve carry no force
     total = 0.0
+    if m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC:
+        for force in d.efc_force[address[pair]].tolist():
+            total += force
+        return total
     wrench = np.zeros(6)
-    contacts = physics.data.contact
-    for i in range(physics.data.ncon):
-        g1, g2 = contacts.geom1[i], contacts.geom2[i]
-        if (g1 in objects and g2 in hand_geom_ids) or (g2 in objects and g1 in hand_geom_ids):
-            mujoco.mj_contactForce(physics.model.ptr, physics.data.ptr, i, wrench)
-            total += wrench[0]  # contact frame x is the normal
+    for i in np.flatnonzero(pair).tolist():
+        mujoco.mj_contactForce(m, d, i, wrench)
+        total += wrench[0]  # contact frame x is the normal
     return total

@@ -43,6 +43,7 @@ import dataclasses
 import math
 import numbers
 from collections.abc import Callable, Mapping
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -126,6 +127,9 @@ PREDICTION_PRESETS: Mapping[str, PredictionConfig] = {
     "exact": PredictionConfig("exact"),
     # The exact savings only.
     "early_stop": PredictionConfig("early_stop", early_stop=True, skip_without_contact=True),
+    # The tasks' default: a branch every third control step at twice the
+    # timestep, none while nothing touches the object.
+    "fast": PredictionConfig("fast", every=3, timestep_factor=2, skip_without_contact=True),
 }
 
 
@@ -283,6 +287,9 @@ class SlipPredictor:
         self._control = np.empty((1, self._steps, ncontrol))
         self._out_state = np.empty((1, self._steps, mujoco.mj_stateSize(model, _STATE_SPEC)))
         self._out_sensors = np.empty((1, self._steps, model.nsensordata))
+        # A BranchBatcher (grab_suite.observables.batching) that makes the
+        # branch together with other simulations'; None: on its own.
+        self.batcher: Any = None
 
     @property
     def horizon(self) -> int:
@@ -424,7 +431,8 @@ class SlipPredictor:
             physics timestep, oldest first.
           lost: Rows -> (K,) bool, whether the grasp counts as lost at each
             row; None: no loss prediction (``time_to_loss`` 1).
-          early_stop: Roll out ``chunk_steps`` at a time and stop once every
+          early_stop: Roll out ``chunk_steps`` at a time (never batched with
+            other simulations' branches) and stop once every
             segment in contact now (negative distance) has a detected slip
             and, where ``need_loss``, the loss is found; or once the grasp is
             lost.
@@ -447,16 +455,27 @@ class SlipPredictor:
         keep = detector.history_samples + 1  # rows a flag can depend on, and one more
         while start < steps:
             end = min(start + chunk, steps)
-            rollout.rollout(
-                self._model,
-                self._scratch,
-                self._state[None],
-                self._control[:, start:end],
-                control_spec=_CONTROL_SPEC,
-                initial_warmstart=warmstart,
-                state=self._out_state[:, start:end],
-                sensordata=self._out_sensors[:, start:end],
-            )
+            if self.batcher is not None and chunk == steps:  # one chunk: batched with others
+                self.batcher.rollout(
+                    self._model,
+                    self._state,
+                    self._control[0],
+                    warmstart[0],
+                    _CONTROL_SPEC,
+                    self._out_state[0],
+                    self._out_sensors[0],
+                )
+            else:
+                rollout.rollout(
+                    self._model,
+                    self._scratch,
+                    self._state[None],
+                    self._control[:, start:end],
+                    control_spec=_CONTROL_SPEC,
+                    initial_warmstart=warmstart,
+                    state=self._out_state[:, start:end],
+                    sensordata=self._out_sensors[:, start:end],
+                )
             rows = self._out_sensors[0, start:end]
             window = np.vstack([context[len(context) - keep :] if start else context, rows])
             flags = np.asarray(detector.flags(columns.signals(window)), dtype=bool)[-len(rows) :]

@@ -23,7 +23,6 @@ from grab_suite.agents.ppo.config import CONFIGS, PPOConfig, get_config
 from grab_suite.agents.ppo.distributed import (
     CollectionError,
     RayCollector,
-    collection_throughput,
     make_collector,
     split_slots,
 )
@@ -64,7 +63,6 @@ __all__ = [
     "RayCollector",
     "batch_seeds",
     "collect_batch",
-    "collection_throughput",
     "compute_gae",
     "derive_seed",
     "explained_variance",

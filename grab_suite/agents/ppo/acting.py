@@ -15,8 +15,10 @@ observations into the same stack before evaluating the policy.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from collections.abc import Callable, Mapping, Sequence
+from concurrent import futures
 from typing import Any, NamedTuple, Protocol
 
 import acme
@@ -28,6 +30,7 @@ from dm_control.rl import control
 
 from grab_suite.agents.ppo.config import PPOConfig
 from grab_suite.agents.ppo.networks import PPONetworks, make_networks
+from grab_suite.observables.batching import BranchBatcher, step_together
 
 __all__ = [
     "MODES",
@@ -310,6 +313,19 @@ def step_environment(
     return timestep, float(timestep.reward), float(timestep.discount), timestep.last()
 
 
+def _step_and_reset(
+    env: dm_env.Environment,
+    action: np.ndarray,
+    recoverable_errors: tuple[type[BaseException], ...],
+    *,
+    slot: int,
+    step: int,
+) -> tuple[tuple[dm_env.TimeStep | None, float, float, bool], dm_env.TimeStep | None]:
+    """`step_environment`, then the next episode's first timestep where this one ended."""
+    result = step_environment(env, action, recoverable_errors, slot=slot, step=step)
+    return result, env.reset() if result[3] else None
+
+
 def collect_batch(
     envs: Sequence[dm_env.Environment],
     actor: PPOActor,
@@ -317,6 +333,7 @@ def collect_batch(
     seeds: Sequence[int],
     *,
     recoverable_errors: tuple[type[BaseException], ...] = PHYSICS_ERRORS,
+    batcher: BranchBatcher | None = None,
 ) -> Batch:
     """Steps every environment ``steps_per_env`` times with ``actor``; see `Batch`.
 
@@ -324,6 +341,11 @@ def collect_batch(
     comes from a generator seeded from ``seeds[i]`` too. A step that raises one of
     ``recoverable_errors`` (dm_control's PhysicsError by default) is counted, recorded
     as a termination (reward 0, discount 0, episode end) and followed by a reset.
+
+    With a ``batcher`` (``grab_suite.observables.batching.BranchBatcher``,
+    shared by the environments' tasks through ``share_branches``) the
+    environments of a time step are stepped in threads and their slip
+    branches made as one rollout call; the batch is the same bit for bit.
     """
     if len(seeds) != len(envs):
         raise ValueError(f"{len(envs)} environments but {len(seeds)} seeds")
@@ -353,29 +375,43 @@ def collect_batch(
     running_length = [0] * num_envs
     physics_errors = 0
 
-    for t in range(horizon):
-        step = actor.policy_step(obs, b_noise[t])
-        env_actions = networks.to_env_action(step.actions)
-        b_obs[t], b_actions[t], b_log_probs[t], b_values[t] = obs, *step
-        next_rows: list[torch.Tensor] = []
-        for i, env in enumerate(envs):
-            timestep, reward, discount, end = step_environment(
-                env, env_actions[i], recoverable_errors, slot=i, step=t
+    # Threads step the environments of a time step together when their branches are batched.
+    executor = futures.ThreadPoolExecutor(num_envs) if batcher is not None else None
+    try:
+        for t in range(horizon):
+            step = actor.policy_step(obs, b_noise[t])
+            env_actions = networks.to_env_action(step.actions)
+            b_obs[t], b_actions[t], b_log_probs[t], b_values[t] = obs, *step
+            next_rows: list[torch.Tensor] = []
+            results = step_together(
+                batcher,
+                [
+                    functools.partial(
+                        _step_and_reset, env, env_actions[i], recoverable_errors, slot=i, step=t
+                    )
+                    for i, env in enumerate(envs)
+                ],
+                executor,
             )
-            if timestep is None:
-                physics_errors += 1
-            elif timestep.last():
-                last_observations[t, i] = networks.flatten(timestep.observation)
-            running_return[i] += reward
-            running_length[i] += 1
-            if end:
-                episode_returns.append(running_return[i])
-                episode_lengths.append(running_length[i])
-                running_return[i], running_length[i] = 0.0, 0
-                timestep = env.reset()
-            b_rewards[t, i], b_discounts[t, i], b_ends[t, i] = reward, discount, end
-            next_rows.append(networks.flatten(timestep.observation))
-        obs = torch.stack(next_rows)
+            for i in range(num_envs):
+                (timestep, reward, discount, end), first = results[i]
+                if timestep is None:
+                    physics_errors += 1
+                elif timestep.last():
+                    last_observations[t, i] = networks.flatten(timestep.observation)
+                running_return[i] += reward
+                running_length[i] += 1
+                if end:
+                    episode_returns.append(running_return[i])
+                    episode_lengths.append(running_length[i])
+                    running_return[i], running_length[i] = 0.0, 0
+                    timestep = first
+                b_rewards[t, i], b_discounts[t, i], b_ends[t, i] = reward, discount, end
+                next_rows.append(networks.flatten(timestep.observation))
+            obs = torch.stack(next_rows)
+    finally:
+        if executor is not None:
+            executor.shutdown()
 
     b_episode_ends = torch.from_numpy(b_ends)
     with torch.no_grad():
@@ -424,7 +460,17 @@ class Collector(Protocol):
 
 
 class LocalCollector:
-    """`Collector` stepping ``config.num_envs`` environments in this process."""
+    """`Collector` stepping ``config.num_envs`` environments in this process.
+
+    Args:
+      env_factory: Makes one environment.
+      config: The PPO settings (``num_envs``, ``steps_per_env``, ``seed``).
+      recoverable_errors: Step errors that end an episode instead of the run.
+      branch_threads: With slip-aware tasks, make the environments' slip
+        branches of a time step as one ``mujoco.rollout`` call on this many
+        threads (``BranchBatcher``; the batches are the same bit for bit).
+        None: each environment branches on its own.
+    """
 
     def __init__(
         self,
@@ -432,10 +478,20 @@ class LocalCollector:
         config: PPOConfig,
         *,
         recoverable_errors: tuple[type[BaseException], ...] = PHYSICS_ERRORS,
+        branch_threads: int | None = None,
     ) -> None:
         self._config = config
         self._recoverable_errors = recoverable_errors
         self._envs = [env_factory() for _ in range(config.num_envs)]
+        self._batcher = None if branch_threads is None else BranchBatcher(branch_threads)
+        if self._batcher is not None:
+            for env in self._envs:
+                task = getattr(env, "task", None)
+                if not hasattr(task, "share_branches"):
+                    raise ValueError(
+                        "branch_threads needs environments around a GraspStability task"
+                    )
+                task.share_branches(self._batcher)
         self._spec = acme.make_environment_spec(self._envs[0])
         self._actor = PPOActor(make_networks(self._spec, config), mode="sample")
 
@@ -456,8 +512,11 @@ class LocalCollector:
             self._config.steps_per_env,
             seeds,
             recoverable_errors=self._recoverable_errors,
+            batcher=self._batcher,
         )
 
     def close(self) -> None:
         for env in self._envs:
             env.close()
+        if self._batcher is not None:
+            self._batcher.close()

@@ -70,7 +70,6 @@ from grab_suite.agents.ppo.acting import (
     _ENV_STREAM,
     _NOISE_STREAM,
     PHYSICS_ERRORS,
-    POLICY_VARIABLES,
     Batch,
     Collector,
     LocalCollector,
@@ -81,7 +80,6 @@ from grab_suite.agents.ppo.acting import (
     step_environment,
 )
 from grab_suite.agents.ppo.config import PPOConfig
-from grab_suite.agents.ppo.learning import PPOLearner
 from grab_suite.agents.ppo.networks import PPONetworks, make_networks
 
 if TYPE_CHECKING:
@@ -90,7 +88,6 @@ if TYPE_CHECKING:
 __all__ = [
     "CollectionError",
     "RayCollector",
-    "collection_throughput",
     "make_collector",
     "split_slots",
     "start_local_ray",
@@ -732,113 +729,3 @@ def _batches_equal(a: Batch, b: Batch) -> bool:
         elif x != y:
             return False
     return True
-
-
-def collection_throughput(
-    env_factory: Callable[[], dm_env.Environment],
-    config: PPOConfig,
-    workers_list: Sequence[int] = (1, 2),
-    batches: int = 2,
-    *,
-    ray_address: str | None = None,
-    worker_cpus: float = 1.0,
-    torch_threads: int | None = 1,
-) -> list[dict[str, Any]]:
-    """Environment steps per second of collection, locally and on Ray, side by side.
-
-    For the local collector and then a `RayCollector` with each of ``workers_list``
-    workers, runs ``batches`` iterations of a training loop (collect batch i with a fresh
-    learner's variables, then `PPOLearner.learn` on it), timing collection and learning
-    separately. Every collector starts from the same learner initialisation, so its
-    batches should equal the local ones (``identical_to_local``). A local Ray instance
-    is started (`start_local_ray`, with ``ceil(max(workers_list) * worker_cpus)`` CPUs,
-    and shut down at the end) unless Ray is already initialised or ``ray_address``
-    names a cluster to join.
-
-    Args:
-      env_factory, config: as for `RayCollector`.
-      workers_list: the Ray worker counts to measure (each >= 1).
-      batches: batches per collector.
-      ray_address: a cluster to join instead of a local Ray instance.
-      worker_cpus: Ray CPUs reserved per worker.
-      torch_threads: torch intra-op threads of this process (restored afterwards) and
-        of the workers; None leaves them alone.
-
-    Returns:
-      One row per collector: ``collector`` ("local" or "ray"), ``workers`` (0 for
-      local), ``num_envs``, ``batch_size``, ``batches``, ``setup_s`` (making the
-      collector: environments, and Ray workers), ``collect_s`` (per batch, mean),
-      ``env_steps_per_s`` (collection only), ``learn_s`` (learner update per batch,
-      mean), ``worker_s_max`` (the slowest worker's collection time per batch, mean; NaN
-      for local) and ``identical_to_local``.
-
-    Raises:
-      ValueError: a worker count below 1.
-    """
-    if any(workers < 1 for workers in workers_list):
-        raise ValueError(f"workers_list must hold positive worker counts, got {workers_list}")
-    ray_started = False
-    if workers_list:
-        num_cpus = max(1, math.ceil(max(workers_list) * worker_cpus))
-        ray_started = _init_ray(ray_address, num_cpus, None)
-    threads = torch.get_num_threads()
-    if torch_threads is not None:
-        torch.set_num_threads(torch_threads)
-    rows: list[dict[str, Any]] = []
-    reference: list[Batch] = []
-    try:
-        for workers in (0, *workers_list):
-            began = time.perf_counter()
-            if workers == 0:
-                collector: LocalCollector | RayCollector = LocalCollector(env_factory, config)
-            else:
-                collector = RayCollector(
-                    env_factory,
-                    config,
-                    num_workers=workers,
-                    ray_address=ray_address,
-                    worker_cpus=worker_cpus,
-                    torch_threads=torch_threads,
-                )
-            setup = time.perf_counter() - began
-            learner = PPOLearner(make_networks(collector.environment_spec, config), config)
-            collect_times, learn_times, worker_times = [], [], []
-            identical = True
-            try:
-                for index in range(batches):
-                    (variables,) = learner.get_variables([POLICY_VARIABLES])
-                    began = time.perf_counter()
-                    batch = collector.collect(variables, index)
-                    collect_times.append(time.perf_counter() - began)
-                    if isinstance(collector, RayCollector):
-                        worker_times.append(max(collector.worker_times_s))
-                    began = time.perf_counter()
-                    learner.learn(batch)
-                    learn_times.append(time.perf_counter() - began)
-                    if workers == 0:
-                        reference.append(batch)
-                    else:
-                        identical = identical and _batches_equal(batch, reference[index])
-            finally:
-                collector.close()
-            rows.append(
-                {
-                    "collector": "local" if workers == 0 else "ray",
-                    "workers": workers,
-                    "num_envs": config.num_envs,
-                    "batch_size": config.batch_size,
-                    "batches": batches,
-                    "setup_s": setup,
-                    "collect_s": float(np.mean(collect_times)),
-                    "env_steps_per_s": config.batch_size * batches / sum(collect_times),
-                    "learn_s": float(np.mean(learn_times)),
-                    "worker_s_max": float(np.mean(worker_times)) if worker_times else math.nan,
-                    "identical_to_local": identical,
-                }
-            )
-            _log.info("collection throughput: %s", rows[-1])
-    finally:
-        torch.set_num_threads(threads)
-        if ray_started:
-            _import_ray().shutdown()
-    return rows
