@@ -272,7 +272,9 @@ def prediction_cost(horizon: int = 100, *, repeats: int = 5) -> PredictionCost:
     15 distance sensors); the raw steps run on a copy of the same state.
     """
     env = suite.load(
-        "sphere_medium", "stabilize_constant", task_kwargs={"random": 0, "slip_horizon": horizon}
+        "sphere_medium",
+        "stabilize_constant",
+        task_kwargs={"random": 0, "slip_horizon": horizon, "slip_prediction": "exact"},
     )
     env.reset()
     env.step(env.task.initial_joint_forces)
@@ -493,7 +495,7 @@ class SlipStepCost:
 def slip_step_cost(
     domain: str = "all",
     *,
-    predictions: Sequence[str] = ("fast", "exact"),
+    predictions: Sequence[str | Any] = ("fast", "exact"),
     n_episodes: int = 6,
     split: str = "test",
     max_steps: int = 300,
@@ -504,8 +506,10 @@ def slip_step_cost(
     ``len / n_episodes``, by id) are replayed under the constant-force
     baseline in every environment in turn, episode by episode, up to
     ``max_steps`` control steps each; only steps are timed, not resets.
+    ``predictions`` are preset names or ``PredictionConfig`` objects.
     """
     from grab_suite.data import load_episodes
+    from grab_suite.observables import resolve_prediction
     from grab_suite.transfer import is_usable
 
     usable = sorted(
@@ -517,8 +521,9 @@ def slip_step_cost(
     episodes = usable[:: max(1, len(usable) // n_episodes)][:n_episodes]
     if not episodes:
         raise ValueError(f"no usable {domain} episodes in split {split!r}")
+    configs = [resolve_prediction(p) for p in predictions]
     kinds = [("noslip", "stabilize_constant_noslip", "exact")] + [
-        (name, "stabilize_constant", name) for name in predictions
+        (config.name, "stabilize_constant", config) for config in configs
     ]
     envs = {
         name: suite.load(
@@ -547,7 +552,7 @@ def slip_step_cost(
         for env in envs.values():
             env.close()
     rate = {name: steps[name] / elapsed[name] for name in envs}
-    return [SlipStepCost(name, len(episodes), rate["noslip"], rate[name]) for name in predictions]
+    return [SlipStepCost(c.name, len(episodes), rate["noslip"], rate[c.name]) for c in configs]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -566,7 +571,7 @@ class ThreadSpeedup:
 
 
 def prediction_thread_speedup(
-    domain: str = "all", *, n_states: int = 8, threads: int = 2, repeats: int = 5
+    domain: str = "all", *, n_states: int = 8, threads: int = 2, repeats: int = 15
 ) -> ThreadSpeedup:
     """Times ``BranchBatcher``'s one rollout call over ``n_states`` live states, 1 thread vs N.
 

@@ -14,6 +14,7 @@ traceback of every error.
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import os
 import sys
@@ -86,6 +87,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         step_throughput,
     )
 
+    figures: dict[str, float] = {}
+
     table = Table(title=f"env.step against raw mj_step on the same model ({args.domain})")
     for column in (
         "task",
@@ -122,6 +125,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                 ours[task] = r
     Console(width=max(Console().width, 110)).print(table)
     without, with_slip = ours[noslip], ours[noslip.removesuffix("_noslip")]
+    figures["env_over_raw_noslip"] = without.ratio
     print(f"ratio env/raw without slip: {without.ratio:.3f} (goal >= 0.85)")
     print(f"ratio env/raw with slip: {with_slip.ratio:.3f}")
     print(f"reset: {without.reset_ms:.1f} ms without slip (goal < 50 ms)")
@@ -136,6 +140,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         f"{n.off_solver_iterations:.1f}/{n.on_solver_iterations:.1f}"
     )
     p = prediction_cost(args.horizon)
+    figures["prediction_over_raw"] = p.ratio
     print(
         f"slip prediction, horizon {p.horizon}: {1e3 * p.prediction_s:.2f} ms; "
         f"{p.horizon} raw mj_steps {1e3 * p.raw_steps_s:.2f} ms; ratio {p.ratio:.2f} "
@@ -147,7 +152,98 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         f"{c.plus_env_steps_per_s:.0f}/{c.base_env_steps_per_s:.0f} env steps/s, "
         f"step time ratio {c.ratio:.3f} (goal <= 1.10)"
     )
+    figures.update(_bench_slip_throughput(args))
+    if args.json is not None:
+        from grab_suite import fileio
+
+        fileio.write_json(args.json, figures)
+        print(f"figures written to {args.json}")
     return 0
+
+
+def _bench_slip_throughput(args: argparse.Namespace) -> dict[str, float]:
+    """The slip-aware figures of ``bench``: step cost, threads, fidelity, training rate."""
+    import dataclasses
+
+    from grab_suite.agents.ppo import get_config
+    from grab_suite.analysis.prediction_fidelity import fidelity_table, measure_fidelity
+    from grab_suite.benchmarking import (
+        collection_throughput,
+        prediction_thread_speedup,
+        slip_step_cost,
+    )
+    from grab_suite.observables import PREDICTION_PRESETS
+    from grab_suite.runs import RunSpec, make_env
+
+    figures: dict[str, float] = {}
+    default = "fast"
+    costs = slip_step_cost(
+        args.slip_domain, predictions=(default, "exact"), n_episodes=args.episodes
+    )
+    for cost in costs:
+        print(
+            f"slip-aware step ({cost.prediction}) against no-slip, {cost.episodes} test "
+            f"episodes of {args.slip_domain}: {cost.slip_steps_per_s:.0f}/"
+            f"{cost.noslip_steps_per_s:.0f} env steps/s, step time ratio {cost.ratio:.2f}"
+            + (" (goal <= 2.5)" if cost.prediction == default else "")
+        )
+    figures["slip_step_over_noslip_step"] = costs[0].ratio
+    figures["exact_slip_step_over_noslip_step"] = costs[1].ratio
+    t = prediction_thread_speedup(args.slip_domain, n_states=args.train_envs)
+    print(
+        f"batched slip prediction, {t.n_states} states in one rollout call: "
+        f"{1e3 * t.one_thread_s:.1f} ms on 1 thread, {1e3 * t.threaded_s:.1f} ms on "
+        f"{t.threads}, speedup {t.ratio:.2f} (goal >= 1.6)"
+    )
+    figures["prediction_thread_speedup"] = t.ratio
+    traces = measure_fidelity(
+        options={default: PREDICTION_PRESETS[default]},
+        every=args.fidelity_every,
+        progress=False,
+    )
+    rows = fidelity_table(traces)
+    for row in rows:
+        print(
+            f"{default} against exact under {row.controller} ({len(traces) // 2} test "
+            f"episodes): agreement {row.agreement:.4f}, time error {row.time_error_ms:.2f} ms "
+            "(goals >= 0.95, <= 10 ms)"
+        )
+    figures["default_prediction_agreement"] = min(r.agreement for r in rows)
+    figures["default_time_error_ms"] = max(r.time_error_ms for r in rows)
+    config = dataclasses.replace(
+        get_config("improved"),
+        num_envs=args.train_envs,
+        batch_size=args.train_envs * args.train_steps,
+        num_minibatches=max(1, args.train_envs * args.train_steps // 256),
+    )
+    rows = collection_throughput(
+        functools.partial(make_env, RunSpec()),  # what `grab-suite train` trains on
+        config,
+        workers_list=(1, 2),
+        batches=args.train_batches,
+    )
+    rate = {row["workers"]: row["train_steps_per_s"] for row in rows}
+    print(
+        f"PPO training with slip (the default run: {config.num_envs} environments, batch "
+        f"{config.batch_size}, "
+        f"collect + learn): {rate[0]:.0f} steps/s local, {rate[1]:.0f} on 1 Ray worker, "
+        f"{rate[2]:.0f} on 2, speedup {rate[2] / rate[1]:.2f} (goal >= 1.7)"
+    )
+    figures["train_steps_per_s_local"] = rate[0]
+    figures["train_steps_per_s_1_worker"] = rate[1]
+    figures["train_steps_per_s_2_workers"] = rate[2]
+    best = max(rate.values())
+    figures["thesis_budget_hours_estimate"] = _THESIS_BUDGET_STEPS / best / 3600
+    print(
+        f"thesis budget ({_THESIS_BUDGET_STEPS / 1e6:.2f}M steps with slip) at {best:.0f} "
+        f"steps/s: {figures['thesis_budget_hours_estimate']:.1f} h (goal <= 3 h)"
+    )
+    return figures
+
+
+# The thesis's PPO training budget in environment steps: 500 batches of 16,384
+# timesteps (thesis Sec. 3.11).
+_THESIS_BUDGET_STEPS = 500 * 16384
 
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
@@ -665,6 +761,24 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=500, help="control steps per timed run")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--horizon", type=int, default=100, help="slip prediction horizon (steps)")
+    p.add_argument("--json", default=None, help="write every figure to this JSON file")
+    p.add_argument(
+        "--slip-domain", default="all", help="domain of the slip-aware throughput figures"
+    )
+    p.add_argument(
+        "--episodes", type=_positive, default=6, help="test episodes timed, slip against not"
+    )
+    p.add_argument(
+        "--fidelity-every",
+        type=_positive,
+        default=25,
+        help="one test episode in this many replayed for the fidelity figures",
+    )
+    p.add_argument("--train-envs", type=_positive, default=8, help="PPO environments")
+    p.add_argument(
+        "--train-steps", type=_positive, default=64, help="PPO steps per environment and batch"
+    )
+    p.add_argument("--train-batches", type=_positive, default=2, help="PPO batches timed")
     p.set_defaults(fn=_cmd_bench)
 
     p = sub.add_parser(

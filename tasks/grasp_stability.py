@@ -153,7 +153,10 @@ class SlipOutlook:
         segment (1: none within the horizon).
       time_to_loss: Normalised time to the grasp loss (the task's own
         ``GraspLoss`` test applied to the branch), 1 if none.
-      rows: (H, nsensordata) the branch's sensor rows, row 0 the present.
+      rows: (K, nsensordata) the branch's sensor rows, row 0 the present: H
+        rows with the ``exact`` prediction, H / ``timestep_factor`` of a
+        coarser branch, fewer after an early stop, none where the times were
+        carried from an earlier branch (``TaskConfig.slip_prediction``).
     """
 
     time_to_slip: np.ndarray

@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from grab_suite import cli
@@ -97,9 +98,41 @@ def test_synthesize_and_transfer_cli(tmp_path, capsys):
     assert "1 cached" in capsys.readouterr().out
 
 
-def test_bench_prints_ratio(capsys):
-    assert cli.main(["bench", "--steps", "20", "--repeats", "1"]) == 0
+@pytest.mark.slow
+def test_bench_prints_ratio(capsys, tmp_path):
+    path = tmp_path / "bench.json"
+    args = ["bench", "--steps", "20", "--repeats", "1", "--json", str(path), "--episodes", "1"]
+    small = ["--fidelity-every", "100", "--train-envs", "2", "--train-steps", "8"]
+    assert cli.main([*args, *small, "--train-batches", "1"]) == 0
     out = capsys.readouterr().out
+    figures = json.loads(path.read_text())
+    for key in (
+        "env_over_raw_noslip",
+        "slip_step_over_noslip_step",
+        "prediction_over_raw",
+        "prediction_thread_speedup",
+        "default_prediction_agreement",
+        "default_time_error_ms",
+        "train_steps_per_s_1_worker",
+        "train_steps_per_s_2_workers",
+        "thesis_budget_hours_estimate",
+    ):
+        assert np.isfinite(figures[key]) and figures[key] >= 0, key
+    assert 0 <= figures["default_prediction_agreement"] <= 1
+    budget = (
+        500
+        * 16384
+        / max(
+            figures[k]
+            for k in (
+                "train_steps_per_s_local",
+                "train_steps_per_s_1_worker",
+                "train_steps_per_s_2_workers",
+            )
+        )
+    )
+    assert figures["thesis_budget_hours_estimate"] == pytest.approx(budget / 3600)
+    assert f"speedup {figures['prediction_thread_speedup']:.2f}" in out
     for label in ("ratio env/raw without slip:", "ratio env/raw with slip:"):
         ratio = float(out.split(label)[1].split()[0])
         assert 0 < ratio < 2

@@ -116,7 +116,7 @@ def test_every_k_carries_the_last_branch_less_the_time_elapsed(states):
 def test_the_exact_preset_is_the_thesis_branch_and_others_are_named():
     assert PREDICTION_PRESETS["exact"].exact
     assert not PREDICTION_PRESETS["early_stop"].exact
-    assert TaskConfig().slip_prediction == PREDICTION_PRESETS["exact"]
+    assert TaskConfig().slip_prediction == PREDICTION_PRESETS["fast"]
     assert resolve_prediction("early_stop").early_stop
     with pytest.raises(ValueError, match="unknown slip prediction 'fastest'; valid: exact"):
         resolve_prediction("fastest")

@@ -127,9 +127,11 @@ PREDICTION_PRESETS: Mapping[str, PredictionConfig] = {
     "exact": PredictionConfig("exact"),
     # The exact savings only.
     "early_stop": PredictionConfig("early_stop", early_stop=True, skip_without_contact=True),
-    # The tasks' default: a branch every third control step at twice the
-    # timestep, none while nothing touches the object.
-    "fast": PredictionConfig("fast", every=3, timestep_factor=2, skip_without_contact=True),
+    # The tasks' default: a branch every fourth control step at twice the
+    # timestep, none while nothing touches the object. On 51 test episodes it
+    # agrees with "exact" on 99.1% of segment-steps with a 1.0-2.2 ms mean
+    # time error, for 13% of its prediction cost (docs/tasks.md).
+    "fast": PredictionConfig("fast", every=4, timestep_factor=2, skip_without_contact=True),
 }
 
 
