@@ -508,14 +508,10 @@ def slip_step_cost(
     ``max_steps`` control steps each; only steps are timed, not resets.
     ``predictions`` are preset names or ``PredictionConfig`` objects.
     """
-    from grab_suite.data import load_episodes
     from grab_suite.observables import resolve_prediction
-    from grab_suite.transfer import is_usable
+    from grab_suite.transfer import usable_episodes
 
-    usable = sorted(
-        (e for e in load_episodes(split=split) if is_usable(e) and e.transferred),
-        key=lambda e: e.id,
-    )
+    usable = usable_episodes(split=split)
     if domain != "all":
         usable = [e for e in usable if e.object_name == domain]
     episodes = usable[:: max(1, len(usable) // n_episodes)][:n_episodes]

@@ -200,3 +200,16 @@ def test_a_reused_scene_transfers_as_a_fresh_one():
             info, was = new.metadata["transfer"], shipped.metadata["transfer"]
             if info.get("reading") == was.get("reading"):
                 assert not episode_differences(new, shipped, rtol=1e-6), new.id
+
+
+def test_usable_episodes_are_the_transferred_usable_ones_by_id():
+    from grab_suite.transfer import usable_episodes
+
+    test = load_episodes(split="test")
+    usable = usable_episodes(split="test")
+    assert [e.id for e in usable] == sorted(e.id for e in test if e.transferred and is_usable(e))
+    assert len(usable) < len(test)  # the infeasible ones are left out
+    given = list(reversed(test[:20]))  # episodes given: no split, sorted by id
+    assert [e.id for e in usable_episodes(given)] == sorted(
+        e.id for e in given if e.transferred and is_usable(e)
+    )

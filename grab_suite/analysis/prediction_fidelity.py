@@ -32,14 +32,14 @@ from typing import Any
 import acme
 import numpy as np
 
-from grab_suite.data import Episode, load_episodes
+from grab_suite.data import Episode
 from grab_suite.observables.prediction import (
     PredictionConfig,
     PredictionSchedule,
     SlipPredictor,
     resolve_prediction,
 )
-from grab_suite.transfer import is_usable
+from grab_suite.transfer import usable_episodes
 
 __all__ = [
     "CONTROLLERS",
@@ -269,10 +269,7 @@ def measure_fidelity(
     for name in controllers:
         if name not in CONTROLLERS:
             raise ValueError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLERS)}")
-    if source is None or isinstance(source, (str, os.PathLike)):
-        source = load_episodes(source, split=split)
-    episodes = sorted((e for e in source if is_usable(e) and e.transferred), key=lambda e: e.id)
-    episodes = episodes[::every][:max_episodes]
+    episodes = usable_episodes(source, split=split)[::every][:max_episodes]
     if not episodes:
         raise ValueError(
             f"no transferred, usable episodes in split {split!r} (run `grab-suite transfer`)"

@@ -66,10 +66,10 @@ from tqdm import tqdm
 
 from grab_suite import fileio, physics_defaults
 from grab_suite.analysis.slip_metrics import SlipTruth, detector_scores, prediction_scores
-from grab_suite.data import Episode, load_episodes
+from grab_suite.data import Episode
 from grab_suite.observables.contacts import SensorSignals, SlipSignals
 from grab_suite.observables.slip import DETECTORS, TactileDetectorConfig, check_positive
-from grab_suite.transfer import is_usable
+from grab_suite.transfer import usable_episodes
 
 __all__ = [
     "DEFAULT_DETECTOR",
@@ -278,9 +278,7 @@ def run_traces(
     """
     detectors = tuple(dict.fromkeys(detectors))
     _check_detectors(detectors)
-    if source is None or isinstance(source, (str, os.PathLike)):
-        source = load_episodes(source, split=split)
-    episodes = [e for e in source if is_usable(e) and e.transferred]
+    episodes = usable_episodes(source, split=split)
     if max_episodes is not None:
         episodes = episodes[:max_episodes]
     if not episodes:

@@ -26,6 +26,7 @@ from grab_suite.transfer.pipeline import (
     transfer_episode,
     transfer_episodes,
     transfer_key,
+    usable_episodes,
     wrist_frame_loads,
 )
 
@@ -52,5 +53,6 @@ __all__ = [
     "transfer_episode",
     "transfer_episodes",
     "transfer_key",
+    "usable_episodes",
     "wrist_frame_loads",
 ]

@@ -87,6 +87,7 @@ __all__ = [
     "transfer_episode",
     "transfer_episodes",
     "transfer_key",
+    "usable_episodes",
     "wrist_frame_loads",
 ]
 
@@ -153,6 +154,21 @@ def is_usable(episode: Episode, key: str | None = None) -> bool:
     if info.get("status") == "infeasible":
         return False
     return key is None or episode.transfer_key == key
+
+
+def usable_episodes(
+    source: str | os.PathLike[str] | Sequence[Episode] | None = None, *, split: str = "test"
+) -> list[Episode]:
+    """The transferred, usable episodes of ``split``, sorted by id: what the studies replay.
+
+    Args:
+      source: An episode folder, the episodes themselves (``split`` is then not
+        applied), or None for the embedded set.
+      split: ``train``, ``test`` or ``all`` of a folder.
+    """
+    if source is None or isinstance(source, (str, os.PathLike)):
+        source = load_episodes(source, split=split)
+    return sorted((e for e in source if e.transferred and is_usable(e)), key=lambda e: e.id)
 
 
 def wrist_frame_loads(episode: Episode, gravity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
