@@ -71,7 +71,7 @@ def test_a_coarser_branch_runs_on_its_own_copy_of_the_model(states):
     assert predictor.steps == HORIZON // 2
     assert predictor.model.opt.timestep == 2 * model.opt.timestep
     assert model.opt.timestep == env.task.physics_timestep  # the live model is untouched
-    assert predictor.detector.timestep == 2 * env.task.slip_predictor.detector.timestep
+    assert predictor.detector.timestep == 2 * env.task.config.slip_detector.timestep
     data, pos, quat, history, _ = snapshots[10]
     outlook = predictor.outlook(data, np.array(data.ctrl), pos, quat, history)
     assert outlook.rows.shape == (HORIZON // 2, model.nsensordata)

@@ -1,7 +1,9 @@
 """Slip prediction: the branch is the live simulation's future, bit for bit.
 
 The rollout fast path equals the mj_step reference, and both equal what the
-live environment then does under the same constant action.
+live environment then does under the same constant action. The tasks here
+predict with the ``exact`` preset (a full branch at every control step); the
+cheaper presets are tested in test_prediction_schedule.py.
 """
 
 import mujoco
@@ -25,7 +27,9 @@ HORIZON = 60
 def scene():
     """The sphere_medium task after a few steps: a transferred grasp in motion."""
     env = suite.load(
-        "sphere_medium", "stabilize_constant", task_kwargs={"random": 0, "slip_horizon": HORIZON}
+        "sphere_medium",
+        "stabilize_constant",
+        task_kwargs={"random": 0, "slip_horizon": HORIZON, "slip_prediction": "exact"},
     )
     env.reset()
     for _ in range(2):  # a warm start that is not zero
@@ -141,7 +145,9 @@ def test_branch_is_the_live_future_bit_for_bit():
     the contact distances and every other sensor.
     """
     env = suite.load(
-        "sphere_medium", "stabilize_constant", task_kwargs={"random": 0, "slip_horizon": HORIZON}
+        "sphere_medium",
+        "stabilize_constant",
+        task_kwargs={"random": 0, "slip_horizon": HORIZON, "slip_prediction": "exact"},
     )
     task = env.task
     task.record_substeps(True)
@@ -171,7 +177,9 @@ def test_branch_is_the_live_future_bit_for_bit():
 def test_warmstart_matters():
     """Without qacc_warmstart the branch is not bit-exact in general (why it is snapshot)."""
     env = suite.load(
-        "sphere_medium", "stabilize_constant", task_kwargs={"random": 3, "slip_horizon": HORIZON}
+        "sphere_medium",
+        "stabilize_constant",
+        task_kwargs={"random": 3, "slip_horizon": HORIZON, "slip_prediction": "exact"},
     )
     env.reset()
     differs = []
@@ -211,7 +219,12 @@ def test_legacy_branch_runs_the_wrist_one_step_ahead():
         env = suite.load(
             "sphere_medium",
             "stabilize_constant",
-            task_kwargs={"random": 0, "slip_horizon": HORIZON, "slip_branch": mode},
+            task_kwargs={
+                "random": 0,
+                "slip_horizon": HORIZON,
+                "slip_branch": mode,
+                "slip_prediction": "exact",
+            },
         )
         task = env.task
         env.reset()
