@@ -588,7 +588,7 @@ class GraspStability(composer.Task):
             data.mocap_quat.tobytes(),
         )
         if self._outlook[0] != key:
-            self._outlook = (key, self._new_outlook(data))
+            self._outlook = (key, self._new_outlook(physics))
         cached = self._outlook[1]
         name = ("slip", detector)
         if name not in cached:
@@ -666,23 +666,24 @@ class GraspStability(composer.Task):
             rotation > np.radians(loss.max_rotation_deg)
         )
 
-    def _new_outlook(self, data) -> dict:
+    def _new_outlook(self, physics: mjcf.Physics) -> dict:
         """The task detector's times and the loss time of this state, as PredictionConfig says."""
-        history = np.array(self._history) if self._history and not self._legacy_branch else None
+        inputs = self.branch_inputs(physics)
         outlook = self._schedule.outlook(
-            data.ptr,
-            np.array(data.ctrl),
-            *self._branch_poses(),
-            history,
-            index=self._wrist.index,
-            lost=self._lost_rows,
+            inputs.data,
+            inputs.ctrl,
+            inputs.mocap_pos,
+            inputs.mocap_quat,
+            inputs.history,
+            index=inputs.index,
+            lost=inputs.lost,
             need_loss=self._observation_settings.loss_prediction.enabled,
         )
         out = {
             "rows": outlook.rows,
             "time_to_slip": outlook.time_to_slip,
             "loss": outlook.time_to_loss,
-            "history": history,
+            "history": inputs.history,
         }
         if self._prediction.exact:  # the full branch: other detectors read it too
             out["full_rows"] = outlook.rows
