@@ -576,8 +576,8 @@ def prediction_thread_speedup(
     with the ``exact`` preset; best of ``repeats`` for each thread count,
     interleaved.
     """
-    from grab_suite.observables.batching import BranchBatcher, _Job
-    from grab_suite.observables.prediction import _CONTROL_SPEC, _STATE_SPEC
+    from grab_suite.observables.batching import BranchBatcher, BranchJob
+    from grab_suite.observables.prediction import CONTROL_SPEC, STATE_SPEC
 
     env = suite.load(
         domain, "stabilize_constant", task_kwargs={"random": 0, "slip_prediction": "exact"}
@@ -591,23 +591,23 @@ def prediction_thread_speedup(
             model = copy.copy(physics.model.ptr)
             inputs = task.branch_inputs(physics)
             predictor = task.slip_predictor
-            state = np.empty(mujoco.mj_stateSize(model, _STATE_SPEC))
-            mujoco.mj_getState(model, physics.data.ptr, state, _STATE_SPEC)
-            control = predictor._controls(inputs.ctrl, inputs.mocap_pos, inputs.mocap_quat)
+            state = np.empty(mujoco.mj_stateSize(model, STATE_SPEC))
+            mujoco.mj_getState(model, physics.data.ptr, state, STATE_SPEC)
+            control = predictor.controls(inputs.ctrl, inputs.mocap_pos, inputs.mocap_quat)
             jobs.append(
                 (model, state, control, np.array(physics.data.qacc_warmstart), len(control))
             )
     finally:
         env.close()
 
-    def make_jobs() -> list[_Job]:
+    def make_jobs() -> list[BranchJob]:
         return [
-            _Job(
+            BranchJob(
                 model,
                 state,
                 control,
                 warm,
-                int(_CONTROL_SPEC),
+                CONTROL_SPEC,
                 np.empty((n, len(state))),
                 np.empty((n, model.nsensordata)),
             )
@@ -621,7 +621,7 @@ def prediction_thread_speedup(
             for count, batcher in batchers.items():
                 pending = make_jobs()
                 t0 = time.perf_counter()
-                batcher._run(pending)
+                batcher.run(pending)
                 best[count] = min(best[count], time.perf_counter() - t0)
     finally:
         for batcher in batchers.values():

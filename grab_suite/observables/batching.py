@@ -28,13 +28,15 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
-__all__ = ["BranchBatcher", "step_together"]
+__all__ = ["BranchBatcher", "BranchJob", "step_together"]
 
 _T = TypeVar("_T")
 
 
 @dataclasses.dataclass
-class _Job:
+class BranchJob:
+    """One branch to roll out (``BranchBatcher.run``): inputs, and the arrays it fills."""
+
     model: mujoco.MjModel
     state: np.ndarray  # (nstate,)
     control: np.ndarray  # (nstep, ncontrol)
@@ -61,7 +63,7 @@ class BranchBatcher:
         self._data: dict[Any, list[mujoco.MjData]] = {}
         self._condition = threading.Condition()
         self._active = 0
-        self._pending: list[_Job] = []
+        self._pending: list[BranchJob] = []
         self._local = threading.local()
         self.calls = 0  # rollout calls made
         self.branches = 0  # branches rolled out
@@ -124,9 +126,9 @@ class BranchBatcher:
           control_spec: The controls' ``mjtState`` bits.
           state_out, sensors_out: (nstep, nstate) and (nstep, nsensordata), written.
         """
-        job = _Job(model, state, control, warmstart, control_spec, state_out, sensors_out)
+        job = BranchJob(model, state, control, warmstart, control_spec, state_out, sensors_out)
         if not getattr(self._local, "participating", False):
-            self._run([job])
+            self.run([job])
             return
         with self._condition:
             self._pending.append(job)
@@ -143,7 +145,7 @@ class BranchBatcher:
             return
         jobs, self._pending = self._pending, []
         try:
-            self._run(jobs)
+            self.run(jobs)
         except BaseException as error:
             for job in jobs:
                 job.error = error
@@ -151,8 +153,9 @@ class BranchBatcher:
             job.done = True
         self._condition.notify_all()
 
-    def _run(self, jobs: Sequence[_Job]) -> None:
-        groups: dict[Any, list[_Job]] = {}
+    def run(self, jobs: Sequence[BranchJob]) -> None:
+        """Rolls out ``jobs`` now, one ``Rollout`` call per model size signature and length."""
+        groups: dict[Any, list[BranchJob]] = {}
         for job in jobs:
             key = (job.model.signature, len(job.control), job.control_spec)
             groups.setdefault(key, []).append(job)

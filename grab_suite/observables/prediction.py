@@ -53,7 +53,9 @@ from grab_suite.observables.contacts import SignalColumns
 from grab_suite.observables.slip import Detector, first_flag, resolve_detector
 
 __all__ = [
+    "CONTROL_SPEC",
     "PREDICTION_PRESETS",
+    "STATE_SPEC",
     "BranchOutlook",
     "PredictionConfig",
     "PredictionSchedule",
@@ -166,12 +168,13 @@ class BranchOutlook:
     time_to_loss: float
 
 
-_CONTROL_SPEC = (
+# What a branch's controls and initial state hold (``mjtState`` bits).
+CONTROL_SPEC = int(
     mujoco.mjtState.mjSTATE_CTRL
     | mujoco.mjtState.mjSTATE_MOCAP_POS
     | mujoco.mjtState.mjSTATE_MOCAP_QUAT
 )
-_STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
+STATE_SPEC = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
 
 
 def time_to_slip(
@@ -284,10 +287,10 @@ class SlipPredictor:
         self._steps = math.ceil(horizon / self._factor)
         self._columns = columns
         self._scratch = mujoco.MjData(model)
-        self._state = np.empty(mujoco.mj_stateSize(model, _STATE_SPEC))
-        ncontrol = mujoco.mj_stateSize(model, _CONTROL_SPEC)
+        self._state = np.empty(mujoco.mj_stateSize(model, STATE_SPEC))
+        ncontrol = mujoco.mj_stateSize(model, CONTROL_SPEC)
         self._control = np.empty((1, self._steps, ncontrol))
-        self._out_state = np.empty((1, self._steps, mujoco.mj_stateSize(model, _STATE_SPEC)))
+        self._out_state = np.empty((1, self._steps, mujoco.mj_stateSize(model, STATE_SPEC)))
         self._out_sensors = np.empty((1, self._steps, model.nsensordata))
         # A BranchBatcher (grab_suite.observables.batching) that makes the
         # branch together with other simulations'; None: on its own.
@@ -326,7 +329,7 @@ class SlipPredictor:
         """``sensordata`` columns of the distance sensors, one per segment."""
         return self._columns.distance.copy()
 
-    def _controls(
+    def controls(
         self, ctrl: np.ndarray, mocap_pos: np.ndarray, mocap_quat: np.ndarray
     ) -> np.ndarray:
         """(steps, ncontrol) control rows in mjtState order: ctrl, mocap_pos, mocap_quat.
@@ -351,14 +354,14 @@ class SlipPredictor:
         Args (shapes): ctrl (nu,), held; mocap_pos [H] x nmocap x 3 and
         mocap_quat [H] x nmocap x 4, the mocap pose applied before each step.
         """
-        mujoco.mj_getState(self._model, data, self._state, _STATE_SPEC)
-        self._control[0] = self._controls(ctrl, mocap_pos, mocap_quat)
+        mujoco.mj_getState(self._model, data, self._state, STATE_SPEC)
+        self._control[0] = self.controls(ctrl, mocap_pos, mocap_quat)
         rollout.rollout(
             self._model,
             self._scratch,
             self._state[None],
             self._control,
-            control_spec=_CONTROL_SPEC,
+            control_spec=CONTROL_SPEC,
             initial_warmstart=data.qacc_warmstart[None].copy(),
             state=self._out_state,
             sensordata=self._out_sensors,
@@ -370,14 +373,14 @@ class SlipPredictor:
     ) -> np.ndarray:
         """Reference: the same branch with a Python loop of ``mj_step`` on a scratch copy."""
         scratch = mujoco.MjData(self._model)
-        mujoco.mj_getState(self._model, data, self._state, _STATE_SPEC)
-        mujoco.mj_setState(self._model, scratch, self._state, _STATE_SPEC)
+        mujoco.mj_getState(self._model, data, self._state, STATE_SPEC)
+        mujoco.mj_setState(self._model, scratch, self._state, STATE_SPEC)
         scratch.time = data.time
         scratch.qacc_warmstart[:] = data.qacc_warmstart
-        controls = self._controls(ctrl, mocap_pos, mocap_quat)
+        controls = self.controls(ctrl, mocap_pos, mocap_quat)
         out = np.empty((self._steps, self._model.nsensordata))
         for k in range(self._steps):
-            mujoco.mj_setState(self._model, scratch, controls[k], _CONTROL_SPEC)
+            mujoco.mj_setState(self._model, scratch, controls[k], CONTROL_SPEC)
             mujoco.mj_step(self._model, scratch)
             out[k] = scratch.sensordata
         return out
@@ -446,8 +449,8 @@ class SlipPredictor:
         if history is not None and detector.history_samples:
             past = min(len(history), detector.history_samples)
         context = history[len(history) - past :] if past else np.zeros((0, self._model.nsensordata))
-        mujoco.mj_getState(self._model, data, self._state, _STATE_SPEC)
-        self._control[0] = self._controls(ctrl, mocap_pos, mocap_quat)
+        mujoco.mj_getState(self._model, data, self._state, STATE_SPEC)
+        self._control[0] = self.controls(ctrl, mocap_pos, mocap_quat)
         chunk = chunk_steps if early_stop else steps
         touching = np.asarray(data.sensordata)[columns.distance] < 0.0
         first = np.full(len(columns.distance), steps)
@@ -463,7 +466,7 @@ class SlipPredictor:
                     self._state,
                     self._control[0],
                     warmstart[0],
-                    _CONTROL_SPEC,
+                    CONTROL_SPEC,
                     self._out_state[0],
                     self._out_sensors[0],
                 )
@@ -473,7 +476,7 @@ class SlipPredictor:
                     self._scratch,
                     self._state[None],
                     self._control[:, start:end],
-                    control_spec=_CONTROL_SPEC,
+                    control_spec=CONTROL_SPEC,
                     initial_warmstart=warmstart,
                     state=self._out_state[:, start:end],
                     sensordata=self._out_sensors[:, start:end],
@@ -494,7 +497,7 @@ class SlipPredictor:
             slipped = bool(np.all(first[touching] < steps))
             if loss_at < steps or (slipped and (lost is None or not need_loss)):
                 break
-            mujoco.mj_getState(self._model, self._scratch, self._state, _STATE_SPEC)
+            mujoco.mj_getState(self._model, self._scratch, self._state, STATE_SPEC)
             warmstart = self._scratch.qacc_warmstart[None].copy()
         # Physics timesteps over the horizon, as first_flag divides them.
         times = np.where(first < steps, np.minimum(first * self._factor / self._horizon, 1.0), 1.0)
