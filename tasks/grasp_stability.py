@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import mujoco
@@ -73,6 +73,7 @@ from grab_suite.observables.contacts import (
     solve_constraint_forces,
 )
 from grab_suite.observables.prediction import (
+    BranchInputs,
     PredictionSchedule,
     SlipPredictor,
     grasp_motion,
@@ -162,28 +163,6 @@ class SlipOutlook:
     time_to_slip: np.ndarray
     time_to_loss: float
     rows: np.ndarray
-
-
-@dataclasses.dataclass(frozen=True)
-class BranchInputs:
-    """The inputs of one state's slip branch (``GraspStability.branch_inputs``).
-
-    Attributes:
-      data: The live ``MjData`` (a branch leaves it untouched).
-      ctrl: (nu,) the joint forces the branch holds.
-      mocap_pos, mocap_quat: (H, 1, 3) and (H, 1, 4) the wrist poses ahead.
-      history: (L, nsensordata) complete rows of the live past, or None.
-      index: Physics steps since the episode's start.
-      lost: Rows -> (K,) bool, the task's grasp-loss test on branch rows.
-    """
-
-    data: mujoco.MjData
-    ctrl: np.ndarray
-    mocap_pos: np.ndarray
-    mocap_quat: np.ndarray
-    history: np.ndarray | None
-    index: int
-    lost: Callable[[np.ndarray], np.ndarray]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -597,6 +576,8 @@ class GraspStability(composer.Task):
             else:  # another detector reads this state's full branch, made once
                 if "full_rows" not in cached:
                     cached["full_rows"] = self._full_branch(data)
+                if cached["history"] is None:  # a carried prediction read none
+                    cached["history"] = self._live_past()
                 cached[name] = time_to_slip(
                     cached["full_rows"], self._columns, detector, cached["history"]
                 )
@@ -620,17 +601,20 @@ class GraspStability(composer.Task):
         (``grab_suite.analysis.prediction_fidelity``): pass these to a
         ``PredictionSchedule.outlook``.
         """
-        history = np.array(self._history) if self._history and not self._legacy_branch else None
         positions, quaternions = self._branch_poses()
         return BranchInputs(
             data=physics.data.ptr,
             ctrl=np.array(physics.data.ctrl),
             mocap_pos=positions,
             mocap_quat=quaternions,
-            history=history,
+            history=self._live_past(),
             index=self._wrist.index,
             lost=self._lost_rows,
         )
+
+    def _live_past(self) -> np.ndarray | None:
+        """The complete rows of the live past a detector reads (none for the legacy branch)."""
+        return np.array(self._history) if self._history and not self._legacy_branch else None
 
     def _branch_poses(self) -> tuple[np.ndarray, np.ndarray]:
         if self._legacy_branch:  # the wrist one step ahead (see TaskConfig.slip_branch)
@@ -668,22 +652,19 @@ class GraspStability(composer.Task):
 
     def _new_outlook(self, physics: mjcf.Physics) -> dict:
         """The task detector's times and the loss time of this state, as PredictionConfig says."""
-        inputs = self.branch_inputs(physics)
-        outlook = self._schedule.outlook(
-            inputs.data,
-            inputs.ctrl,
-            inputs.mocap_pos,
-            inputs.mocap_quat,
-            inputs.history,
-            index=inputs.index,
-            lost=inputs.lost,
-            need_loss=self._observation_settings.loss_prediction.enabled,
-        )
+        need_loss = self._observation_settings.loss_prediction.enabled
+        # A carried prediction needs no inputs (no copy of the live past).
+        outlook = self._schedule.carried(self._wrist.index)
+        history = None
+        if outlook is None:
+            inputs = self.branch_inputs(physics)
+            history = inputs.history
+            outlook = self._schedule.outlook(inputs, need_loss=need_loss)
         out = {
             "rows": outlook.rows,
             "time_to_slip": outlook.time_to_slip,
             "loss": outlook.time_to_loss,
-            "history": inputs.history,
+            "history": history,
         }
         if self._prediction.exact:  # the full branch: other detectors read it too
             out["full_rows"] = outlook.rows

@@ -7,7 +7,7 @@ from grab_suite.tasks.config import TaskConfig
 
 from grab_suite import suite
 from grab_suite.observables import PREDICTION_PRESETS, PredictionConfig, resolve_prediction
-from grab_suite.observables.prediction import PredictionSchedule, SlipPredictor
+from grab_suite.observables.prediction import BranchInputs, PredictionSchedule, SlipPredictor
 
 HORIZON = 100
 
@@ -89,18 +89,10 @@ def test_every_k_carries_the_last_branch_less_the_time_elapsed(states):
     schedule = PredictionSchedule(_predictor(env), config, substeps)
     results = []
     for data, pos, quat, history, index in snapshots[:7]:
-        results.append(
-            schedule.outlook(
-                data,
-                np.array(data.ctrl),
-                pos,
-                quat,
-                history,
-                index=index,
-                lost=env.task._lost_rows,
-                need_loss=True,
-            )
+        inputs = BranchInputs(
+            data, np.array(data.ctrl), pos, quat, history, index, env.task._lost_rows
         )
+        results.append(schedule.outlook(inputs, need_loss=True))
     assert schedule.branches == 3  # at control steps 0, 3 and 6
     for k in (1, 2):
         for first, later in ((results[0], results[k]), (results[3], results[3 + k])):

@@ -184,16 +184,7 @@ def trace_options(
         exact.append(reference.time_to_slip)
         for name, schedule in schedules.items():
             t0 = time.perf_counter()
-            outlook = schedule.outlook(
-                inputs.data,
-                inputs.ctrl,
-                inputs.mocap_pos,
-                inputs.mocap_quat,
-                inputs.history,
-                index=inputs.index,
-                lost=inputs.lost,
-                need_loss=need_loss,
-            )
+            outlook = schedule.outlook(inputs, need_loss=need_loss)
             option_s[name] += time.perf_counter() - t0
             traced[name].append(outlook.time_to_slip)
         if timestep.last():

@@ -56,6 +56,7 @@ __all__ = [
     "CONTROL_SPEC",
     "PREDICTION_PRESETS",
     "STATE_SPEC",
+    "BranchInputs",
     "BranchOutlook",
     "PredictionConfig",
     "PredictionSchedule",
@@ -147,6 +148,28 @@ def resolve_prediction(spec: str | PredictionConfig) -> PredictionConfig:
         f"unknown slip prediction {spec!r}; valid: {', '.join(PREDICTION_PRESETS)} "
         "or a PredictionConfig"
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class BranchInputs:
+    """The inputs of one state's slip branch (``GraspStability.branch_inputs``).
+
+    Attributes:
+      data: The live ``MjData`` (a branch leaves it untouched).
+      ctrl: (nu,) the joint forces the branch holds.
+      mocap_pos, mocap_quat: (H, 1, 3) and (H, 1, 4) the wrist poses ahead.
+      history: (L, nsensordata) complete rows of the live past, or None.
+      index: Physics steps since the episode's start.
+      lost: Rows -> (K,) bool, the task's grasp-loss test on branch rows.
+    """
+
+    data: mujoco.MjData
+    ctrl: np.ndarray
+    mocap_pos: np.ndarray
+    mocap_quat: np.ndarray
+    history: np.ndarray | None
+    index: int
+    lost: Callable[[np.ndarray], np.ndarray]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -539,48 +562,52 @@ class PredictionSchedule:
         self._carried = None
         self.branches = 0
 
-    def outlook(
-        self,
-        data: mujoco.MjData,
-        ctrl: np.ndarray,
-        mocap_pos: np.ndarray,
-        mocap_quat: np.ndarray,
-        history: np.ndarray | None,
-        *,
-        index: int,
-        lost: Callable[[np.ndarray], np.ndarray] | None,
-        need_loss: bool,
-    ) -> BranchOutlook:
-        """The prediction at physics step ``index`` of the episode (arguments of ``outlook``).
+    def carried(self, index: int) -> BranchOutlook | None:
+        """The times carried from the last branch at physics step ``index``, if no branch is due.
 
         Between branches (``every`` > 1) the rows are empty and the times are
-        the last branch's less the physics steps elapsed.
+        the last branch's less the physics steps elapsed; None when a branch
+        is due (call ``outlook``).
         """
         config, horizon = self._config, self._predictor.horizon
         carried = self._carried
-        if (
+        if not (
             config.every > 1
             and carried is not None
             and 0 <= index - carried[0] < config.every * self._substeps
         ):
-            elapsed = index - carried[0]
-            steps, loss_steps = carried[1], carried[2]
-            slip = np.where(steps < horizon, np.maximum(steps - elapsed, 0) / horizon, 1.0)
-            loss = max(loss_steps - elapsed, 0) / horizon if loss_steps < horizon else 1.0
-            return BranchOutlook(np.zeros((0, 0)), slip, float(loss))
+            return None
+        elapsed = index - carried[0]
+        steps, loss_steps = carried[1], carried[2]
+        slip = np.where(steps < horizon, np.maximum(steps - elapsed, 0) / horizon, 1.0)
+        loss = max(loss_steps - elapsed, 0) / horizon if loss_steps < horizon else 1.0
+        return BranchOutlook(np.zeros((0, 0)), slip, float(loss))
+
+    def outlook(self, inputs: BranchInputs, *, need_loss: bool) -> BranchOutlook:
+        """The prediction of the state ``inputs`` describe: carried, or a new branch.
+
+        Args:
+          inputs: The branch's inputs (``GraspStability.branch_inputs``).
+          need_loss: Whether the loss prediction is observed (a branch is then
+            made even without contact, and an early stop waits for the loss).
+        """
+        result = self.carried(inputs.index)
+        if result is not None:
+            return result
+        config, horizon = self._config, self._predictor.horizon
         columns = self._predictor.columns
-        touching = np.asarray(data.sensordata)[columns.distance] < 0.0
+        touching = np.asarray(inputs.data.sensordata)[columns.distance] < 0.0
         if config.skip_without_contact and not touching.any() and not need_loss:
             result = BranchOutlook(np.zeros((0, 0)), np.ones(len(touching)), 1.0)
         else:
             self.branches += 1
             result = self._predictor.outlook(
-                data,
-                ctrl,
-                mocap_pos,
-                mocap_quat,
-                history,
-                lost=lost,
+                inputs.data,
+                inputs.ctrl,
+                inputs.mocap_pos,
+                inputs.mocap_quat,
+                inputs.history,
+                lost=inputs.lost,
                 early_stop=config.early_stop,
                 chunk_steps=config.chunk_steps,
                 need_loss=need_loss,
@@ -588,7 +615,7 @@ class PredictionSchedule:
         if config.every > 1:
             # Times in physics steps (multiples of 1 / horizon, rounded back).
             self._carried = (
-                int(index),
+                int(inputs.index),
                 np.round(result.time_to_slip * horizon),
                 round(result.time_to_loss * horizon),
             )
