@@ -11,6 +11,15 @@ per control step and calls ``mj_step2``/``mj_step1`` directly: the same calls
 in the same order as ``Physics.step`` with ``legacy_step``, so trajectories
 are bit-identical to ``composer.Environment`` (``tests/test_environment.py``).
 
+A reset that brings another hand or object needs another compiled model.
+PyMJCF's XML generation and MuJoCo's compiler cost about 60 ms together,
+while an episode on the suite's data is a few hundred control steps, so
+``GraspEnvironment`` keeps the compiled ``Physics`` of the last
+``model_cache_size`` models (keyed by the task's ``model_key``) and reuses
+one when its model comes back. ``Physics.reset`` (``mj_resetData``) starts each
+episode from the model's defaults, so a reused model gives the same episode
+bit for bit as a fresh compile (``tests/test_environment.py``).
+
 With ``raise_exception_on_physics_error=False`` a diverging control step ends
 the episode with reward 0 and discount 0, as in composer. Composer stops the
 control step at the first substep that warns; this loop finishes it (MuJoCo
@@ -19,14 +28,23 @@ has already reset the state), so only diverged steps can differ.
 
 from __future__ import annotations
 
+import collections
 import logging
+import weakref
+from collections.abc import Hashable
 
 import dm_env
 import mujoco
-from dm_control import composer
+from dm_control import composer, mjcf
 from dm_control.rl import control
 
-__all__ = ["GraspEnvironment"]
+__all__ = ["DEFAULT_MODEL_CACHE_SIZE", "GraspEnvironment"]
+
+# Compiled models kept per environment (a Physics is about 1.2 MB after
+# stepping; docs/results.md, "Resets"). The embedded training split
+# draws from 285 (subject, object) pairs; a model that is not kept is compiled
+# again from its cached XML (about 36 KB a pair, kept for every pair seen).
+DEFAULT_MODEL_CACHE_SIZE = 64
 
 _log = logging.getLogger(__name__)
 
@@ -40,9 +58,27 @@ class GraspEnvironment(composer.Environment):
     ``initialize_episode_mjcf`` only when that is true. composer's default
     recompiles on every reset (``recompile_mjcf_every_episode=True``), which
     costs tens of milliseconds for an unchanged model.
+
+    A task with a ``model_key`` property (hashable; equal keys promise the
+    same MJCF model) has its compiled models cached: ``model_cache_size``
+    (keyword argument; 0 turns the cache off) bounds how many are kept, the
+    least recently used going first.
     """
 
-    def __init__(self, task: composer.Task, *args, **kwargs) -> None:
+    def __init__(
+        self,
+        task: composer.Task,
+        *args,
+        model_cache_size: int = DEFAULT_MODEL_CACHE_SIZE,
+        **kwargs,
+    ) -> None:
+        if isinstance(model_cache_size, bool) or not isinstance(model_cache_size, int):
+            raise TypeError(f"model_cache_size must be an int, got {model_cache_size!r}")
+        if model_cache_size < 0:
+            raise ValueError(f"model_cache_size must be >= 0, got {model_cache_size}")
+        self._model_cache_size = model_cache_size
+        self._models: collections.OrderedDict[Hashable, mjcf.Physics] = collections.OrderedDict()
+        self._sources: dict[Hashable, tuple[str, dict]] = {}
         self._recompile_when_changed = hasattr(task, "model_changed") and kwargs.get(
             "recompile_mjcf_every_episode", True
         )
@@ -58,8 +94,73 @@ class GraspEnvironment(composer.Environment):
         ):
             self._hooks.initialize_episode_mjcf(self._random_state)
             if self._task.model_changed:
-                self._recompile_physics_and_update_observables()
+                self._recompile_physics_and_update_observables(reset_follows=True)
         return super()._reset_attempt()
+
+    def _recompile_physics_and_update_observables(self, reset_follows: bool = False) -> None:
+        """composer's recompile; ``reset_follows`` skips a redundant observation reset.
+
+        composer resets the new observation updater here, on the state the
+        model compiled with, and again after ``initialize_episode``. When a
+        reset follows and no enabled observable draws noise (a corruptor
+        consumes the environment's random state), the first reset can change
+        nothing: it is skipped, and with it one slip prediction per recompile.
+        """
+        if not reset_follows or self._observables_draw_noise():
+            super()._recompile_physics_and_update_observables()
+            return
+        self._physics_proxy = None
+        self._recompile_physics()
+        self._physics_proxy = weakref.proxy(self._physics)
+        if self._overridden_n_sub_steps is not None:
+            self._n_sub_steps = self._overridden_n_sub_steps
+        else:
+            self._n_sub_steps = self._task.physics_steps_per_control_step
+        self._hooks.refresh_entity_hooks()
+        self._hooks.after_compile(self._physics_proxy, self._random_state)
+        self._observation_updater = self._make_observation_updater()
+
+    def _observables_draw_noise(self) -> bool:
+        return any(
+            obs.enabled and obs.corruptor is not None for obs in self._task.observables.values()
+        )
+
+    @property
+    def cached_models(self) -> tuple[Hashable, ...]:
+        """The ``model_key`` of each compiled ``Physics`` kept, least recently used first."""
+        return tuple(self._models)
+
+    def _recompile_physics(self) -> None:
+        key = getattr(self._task, "model_key", None) if self._model_cache_size else None
+        current = getattr(self, "_physics", None)
+        physics = self._models.get(key) if key is not None else None
+        if physics is not None:
+            self._models.move_to_end(key)
+            self._physics = physics
+            return
+        if current is not None and not any(p is current for p in self._models.values()):
+            current.free()
+        source = self._sources.get(key) if key is not None else None
+        if source is None:
+            mjcf_model = self._task.root_entity.mjcf_model
+            source = (mjcf_model.to_xml_string(), mjcf_model.get_assets())
+            try:
+                physics = mjcf.Physics.from_xml_string(*source)
+            except ValueError:
+                # PyMJCF's own compile names the MJCF element that failed.
+                mjcf.Physics.from_mjcf_model(mjcf_model)
+                raise
+            if key is not None:
+                self._sources[key] = source
+        else:
+            physics = mjcf.Physics.from_xml_string(*source)
+        physics.legacy_step = self._legacy_step
+        if key is not None:
+            self._models[key] = physics
+            while len(self._models) > self._model_cache_size:
+                _, evicted = self._models.popitem(last=False)
+                evicted.free()
+        self._physics = physics
 
     def _fast_path(self) -> bool:
         # The direct calls reproduce Physics.step only for its legacy,

@@ -785,23 +785,36 @@ class GraspStability(composer.Task):
         prop = self._props[episode.object_name]
         if hand is not self._hand or prop is not self._prop:
             self._model_changed = True
-        if hand is not self._hand:
-            self._configure_hand(hand)
-            self._hand.detach()
-            self._arena.add_free_entity(hand)
-            self._wrist.weld_to(hand.root_body)
-            self._hand = hand
-            self._contacts.retarget(segment_geoms=hand.contact_geoms)
-            for sensor in self._pose_sensors:
-                sensor.refname = hand.root_body
-        if prop is not self._prop:
+            # PyMJCF appends an attached entity to the worldbody, so the body,
+            # joint and contact order would follow the history of episodes
+            # (prop first after a change of hand only). The prop is always
+            # attached after the hand: the compiled model then depends on the
+            # (subject, object) pair alone, and so does an episode's trajectory.
             self._prop.detach()
+            if hand is not self._hand:
+                self._configure_hand(hand)
+                self._hand.detach()
+                self._arena.add_free_entity(hand)
+                self._wrist.weld_to(hand.root_body)
+                self._contacts.retarget(segment_geoms=hand.contact_geoms)
+                for sensor in self._pose_sensors:
+                    sensor.refname = hand.root_body
+            if prop is not self._prop:
+                self._contacts.retarget(object_body=prop.body)
+                for sensor in self._pose_sensors:
+                    sensor.objname = prop.body
             self._arena.add_free_entity(prop)
-            self._prop = prop
-            self._contacts.retarget(object_body=prop.body)
-            for sensor in self._pose_sensors:
-                sensor.objname = prop.body
+            self._hand, self._prop = hand, prop
         self._episode = episode
+
+    @property
+    def model_key(self) -> tuple[str, str]:
+        """The (subject, object) of the attached hand and prop.
+
+        The MJCF model is a function of this pair (both are attached in one
+        order), so ``GraspEnvironment`` reuses a compiled model by this key.
+        """
+        return (self._episode.subject, self._episode.object_name)
 
     @property
     def model_changed(self) -> bool:
