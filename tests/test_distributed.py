@@ -335,6 +335,32 @@ def test_inexact_collector_agrees_up_to_round_off(ray_instance, reference):
     torch.testing.assert_close(batch.values[0], expected.values[0], rtol=0, atol=1e-5)
 
 
+def slip_env() -> dm_env.Environment:
+    return suite.load(
+        DOMAIN,
+        "stabilize_constant",
+        task_kwargs={**TASK_KWARGS, "slip_prediction": "exact"},
+    )
+
+
+@pytest.mark.slow
+def test_workers_batching_their_branches_match_local_bit_for_bit(ray_instance):
+    """branch_threads on Ray workers: each batches its own slots' slip branches."""
+    config = dataclasses.replace(CONFIG, batch_size=64)
+    local = ppo.LocalCollector(slip_env, config)
+    networks = ppo.make_networks(local.environment_spec, config)
+    (variables,) = ppo.PPOLearner(networks, config).get_variables(["policy"])
+    expected = local.collect(variables, 0)
+    local.close()
+    with ppo.make_collector(
+        slip_env, config, workers=2, branch_threads=2, worker_cpus=WORKER_CPUS
+    ) as collector:
+        calls = collector.map_environments(lambda env: env.task.slip_predictor.batcher.calls)
+        assert_batches_equal(collector.collect(variables, 0), expected)
+        after = collector.map_environments(lambda env: env.task.slip_predictor.batcher.calls)
+    assert [a > c for a, c in zip(after, calls)] == [True] * config.num_envs
+
+
 @pytest.mark.slow
 def test_worker_killed_before_a_batch_is_replaced(ray_collector, reference, caplog):
     variables, expected, _ = reference[1]

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
+import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent import futures
 from typing import Any, NamedTuple, Protocol
@@ -41,10 +42,14 @@ __all__ = [
     "LocalCollector",
     "PPOActor",
     "PolicyStep",
+    "SlotRollout",
     "batch_seeds",
     "collect_batch",
+    "collect_slots",
     "derive_seed",
+    "merge_rollouts",
     "reseed",
+    "share_branches",
     "step_environment",
 ]
 
@@ -326,6 +331,200 @@ def _step_and_reset(
     return result, env.reset() if result[3] else None
 
 
+@dataclasses.dataclass(frozen=True)
+class SlotRollout:
+    """What `collect_slots` stepped for slots ``[start, start + k)`` of a collector.
+
+    Per-step tensors are ``[T, k, ...]`` as in `Batch`. Unlike a `Batch`, it carries
+    the raw material of the next values, which need every slot's observations in one
+    stack (see `merge_rollouts`): the observations ``s_T`` at the batch's cut and the
+    last observation of every episode that ended by itself. A distributed collector's
+    workers each return one; `merge_rollouts` makes the `Batch`.
+    """
+
+    start: int
+    observations: torch.Tensor  # [T, k, D]
+    actions: torch.Tensor  # [T, k, A]
+    log_probs: torch.Tensor  # [T, k]
+    values: torch.Tensor  # [T, k]
+    rewards: torch.Tensor  # [T, k]
+    discounts: torch.Tensor  # [T, k]
+    episode_ends: torch.Tensor  # [T, k] bool
+    final_observations: torch.Tensor  # [k, D], s_T
+    # (t, global slot, last observation) of episodes that ended at step t (no error).
+    last_observations: tuple[tuple[int, int, torch.Tensor], ...]
+    # (t, global slot, undiscounted return, length) of every episode that ended.
+    episodes: tuple[tuple[int, int, float, int], ...]
+    num_physics_errors: int
+    elapsed_s: float
+
+
+def collect_slots(
+    envs: Sequence[dm_env.Environment],
+    actor: PPOActor,
+    steps_per_env: int,
+    seeds: Sequence[int],
+    *,
+    slots: range | None = None,
+    num_envs: int | None = None,
+    exact: bool = True,
+    recoverable_errors: tuple[type[BaseException], ...] = PHYSICS_ERRORS,
+    batcher: BranchBatcher | None = None,
+) -> SlotRollout:
+    """Steps every environment ``steps_per_env`` times with ``actor``; the core of collection.
+
+    ``envs[j]`` and ``seeds[j]`` belong to slot ``slots[j]`` of a ``num_envs``-slot
+    collector (default: all slots, ``range(len(envs))``). Environment ``j`` is first
+    reseeded from ``seeds[j]`` and reset; its sampling noise comes from a generator
+    seeded from ``seeds[j]`` too. With ``exact`` the policy sees a ``[num_envs, D]``
+    stack with these slots' rows filled (zeros elsewhere), so that a worker's actions
+    are those of one process stepping every slot bit for bit; otherwise only these rows.
+
+    A step that raises one of ``recoverable_errors`` (dm_control's PhysicsError by
+    default) is counted, recorded as a termination (reward 0, discount 0, episode end)
+    and followed by a reset.
+
+    With a ``batcher`` (``grab_suite.observables.batching.BranchBatcher``, shared by the
+    environments' tasks through ``share_branches``) the environments of a time step are
+    stepped in threads and their slip branches made as one rollout call; the rollout is
+    the same bit for bit.
+    """
+    began = time.perf_counter()
+    if len(seeds) != len(envs):
+        raise ValueError(f"{len(envs)} environments but {len(seeds)} seeds")
+    slots = range(len(envs)) if slots is None else slots
+    num_envs = len(envs) if num_envs is None else num_envs
+    if len(slots) != len(envs) or slots.start < 0 or slots.stop > num_envs:
+        raise ValueError(f"slots {slots} do not fit {len(envs)} environments of {num_envs}")
+    networks = actor.networks
+    count, horizon = len(envs), steps_per_env
+    rows = slice(slots.start, slots.stop) if exact else slice(0, count)
+    stack_size = num_envs if exact else count
+    noise = []  # per environment [T, action_size], so that each env's noise is its own
+    timesteps = []
+    for env, seed in zip(envs, seeds):
+        reseed(env, derive_seed(seed, _ENV_STREAM))
+        generator = torch.Generator().manual_seed(derive_seed(seed, _NOISE_STREAM))
+        noise.append(torch.randn(horizon, networks.action_size, generator=generator))
+        timesteps.append(env.reset())
+    b_noise = torch.zeros(horizon, stack_size, networks.action_size)
+    b_noise[:, rows] = torch.stack(noise, dim=1)
+    obs = torch.stack([networks.flatten(ts.observation) for ts in timesteps])
+    stack = torch.zeros(stack_size, networks.observation_size)
+
+    b_obs = torch.zeros(horizon, count, networks.observation_size)
+    b_actions = torch.zeros(horizon, count, networks.action_size)
+    b_log_probs = torch.zeros(horizon, count)
+    b_values = torch.zeros(horizon, count)
+    b_rewards = np.zeros((horizon, count), dtype=np.float32)
+    b_discounts = np.zeros((horizon, count), dtype=np.float32)
+    b_ends = np.zeros((horizon, count), dtype=bool)
+    last_observations: list[tuple[int, int, torch.Tensor]] = []
+    episodes: list[tuple[int, int, float, int]] = []
+    running_return = [0.0] * count
+    running_length = [0] * count
+    physics_errors = 0
+
+    # Threads step the environments of a time step together when their branches are batched.
+    executor = futures.ThreadPoolExecutor(count) if batcher is not None else None
+    try:
+        for t in range(horizon):
+            stack[rows] = obs
+            step = actor.policy_step(stack, b_noise[t])
+            actions, log_probs, values = (x[rows] for x in step)
+            env_actions = networks.to_env_action(actions)
+            b_obs[t], b_actions[t], b_log_probs[t], b_values[t] = obs, actions, log_probs, values
+            results = step_together(
+                batcher,
+                [
+                    functools.partial(
+                        _step_and_reset, env, env_actions[j], recoverable_errors, slot=slot, step=t
+                    )
+                    for j, (env, slot) in enumerate(zip(envs, slots))
+                ],
+                executor,
+            )
+            next_rows: list[torch.Tensor] = []
+            for j, slot in enumerate(slots):
+                (timestep, reward, discount, end), first = results[j]
+                if timestep is None:
+                    physics_errors += 1
+                elif timestep.last():
+                    last_observations.append((t, slot, networks.flatten(timestep.observation)))
+                running_return[j] += reward
+                running_length[j] += 1
+                if end:
+                    episodes.append((t, slot, running_return[j], running_length[j]))
+                    running_return[j], running_length[j] = 0.0, 0
+                    timestep = first
+                b_rewards[t, j], b_discounts[t, j], b_ends[t, j] = reward, discount, end
+                next_rows.append(networks.flatten(timestep.observation))
+            obs = torch.stack(next_rows)
+    finally:
+        if executor is not None:
+            executor.shutdown()
+
+    return SlotRollout(
+        start=slots.start,
+        observations=b_obs,
+        actions=b_actions,
+        log_probs=b_log_probs,
+        values=b_values,
+        rewards=torch.from_numpy(b_rewards),
+        discounts=torch.from_numpy(b_discounts),
+        episode_ends=torch.from_numpy(b_ends),
+        final_observations=obs,
+        last_observations=tuple(last_observations),
+        episodes=tuple(episodes),
+        num_physics_errors=physics_errors,
+        elapsed_s=time.perf_counter() - began,
+    )
+
+
+def merge_rollouts(parts: Sequence[SlotRollout], networks: PPONetworks) -> Batch:
+    """One `Batch` from the rollouts of every slot (any order; they must tile the slots).
+
+    ``networks`` (holding the batch's policy variables) computes the next values that
+    need every slot: V(s_T) over the ``[num_envs, D]`` stack, and V(last observation) over
+    the stack of all episode ends in (step, slot) order.
+    """
+    parts = sorted(parts, key=lambda part: part.start)
+
+    def cat(name: str) -> torch.Tensor:
+        return torch.cat([getattr(part, name) for part in parts], dim=1)
+
+    b_values = cat("values")
+    b_episode_ends = cat("episode_ends")
+    horizon, num_envs = b_values.shape
+    final_observations = torch.cat([part.final_observations for part in parts])
+    last_observations = sorted(
+        (item for part in parts for item in part.last_observations), key=lambda x: x[:2]
+    )
+    episodes = sorted((item for part in parts for item in part.episodes), key=lambda x: x[:2])
+    with torch.no_grad():
+        b_next_values = torch.empty(horizon, num_envs)
+        b_next_values[:-1] = b_values[1:]  # inside an episode V(s_{t+1}) is the next step's V
+        b_next_values[-1] = networks.value(final_observations)  # V(s_T) at the batch's cut
+        b_next_values[b_episode_ends] = 0.0  # after a physics error (discount 0 anyway)
+        if last_observations:  # V(last observation) at episode ends: bootstrap on truncation
+            index = tuple(torch.tensor([item[:2] for item in last_observations]).T)
+            stacked = torch.stack([item[2] for item in last_observations])
+            b_next_values[index] = networks.value(stacked)
+    return Batch(
+        observations=cat("observations"),
+        actions=cat("actions"),
+        log_probs=cat("log_probs"),
+        values=b_values,
+        rewards=cat("rewards"),
+        discounts=cat("discounts"),
+        episode_ends=b_episode_ends,
+        next_values=b_next_values,
+        episode_returns=torch.tensor([item[2] for item in episodes], dtype=torch.float64),
+        episode_lengths=torch.tensor([item[3] for item in episodes], dtype=torch.int64),
+        num_physics_errors=sum(part.num_physics_errors for part in parts),
+    )
+
+
 def collect_batch(
     envs: Sequence[dm_env.Environment],
     actor: PPOActor,
@@ -337,105 +536,17 @@ def collect_batch(
 ) -> Batch:
     """Steps every environment ``steps_per_env`` times with ``actor``; see `Batch`.
 
-    Environment ``i`` is first reseeded from ``seeds[i]`` and reset; its sampling noise
-    comes from a generator seeded from ``seeds[i]`` too. A step that raises one of
-    ``recoverable_errors`` (dm_control's PhysicsError by default) is counted, recorded
-    as a termination (reward 0, discount 0, episode end) and followed by a reset.
-
-    With a ``batcher`` (``grab_suite.observables.batching.BranchBatcher``,
-    shared by the environments' tasks through ``share_branches``) the
-    environments of a time step are stepped in threads and their slip
-    branches made as one rollout call; the batch is the same bit for bit.
+    `collect_slots` over all the environments, merged (`merge_rollouts`).
     """
-    if len(seeds) != len(envs):
-        raise ValueError(f"{len(envs)} environments but {len(seeds)} seeds")
-    networks = actor.networks
-    num_envs, horizon = len(envs), steps_per_env
-    noise = []  # per environment [T, action_size], so that each env's noise is its own
-    timesteps = []
-    for env, seed in zip(envs, seeds):
-        reseed(env, derive_seed(seed, _ENV_STREAM))
-        generator = torch.Generator().manual_seed(derive_seed(seed, _NOISE_STREAM))
-        noise.append(torch.randn(horizon, networks.action_size, generator=generator))
-        timesteps.append(env.reset())
-    b_noise = torch.stack(noise, dim=1)  # [T, N, action_size]
-    obs = torch.stack([networks.flatten(ts.observation) for ts in timesteps])
-
-    b_obs = torch.zeros(horizon, num_envs, networks.observation_size)
-    b_actions = torch.zeros(horizon, num_envs, networks.action_size)
-    b_log_probs = torch.zeros(horizon, num_envs)
-    b_values = torch.zeros(horizon, num_envs)
-    b_rewards = np.zeros((horizon, num_envs), dtype=np.float32)
-    b_discounts = np.zeros((horizon, num_envs), dtype=np.float32)
-    b_ends = np.zeros((horizon, num_envs), dtype=bool)
-    last_observations: dict[tuple[int, int], torch.Tensor] = {}  # (t, env) -> s_{t+1} at an end
-    episode_returns: list[float] = []
-    episode_lengths: list[int] = []
-    running_return = [0.0] * num_envs
-    running_length = [0] * num_envs
-    physics_errors = 0
-
-    # Threads step the environments of a time step together when their branches are batched.
-    executor = futures.ThreadPoolExecutor(num_envs) if batcher is not None else None
-    try:
-        for t in range(horizon):
-            step = actor.policy_step(obs, b_noise[t])
-            env_actions = networks.to_env_action(step.actions)
-            b_obs[t], b_actions[t], b_log_probs[t], b_values[t] = obs, *step
-            next_rows: list[torch.Tensor] = []
-            results = step_together(
-                batcher,
-                [
-                    functools.partial(
-                        _step_and_reset, env, env_actions[i], recoverable_errors, slot=i, step=t
-                    )
-                    for i, env in enumerate(envs)
-                ],
-                executor,
-            )
-            for i in range(num_envs):
-                (timestep, reward, discount, end), first = results[i]
-                if timestep is None:
-                    physics_errors += 1
-                elif timestep.last():
-                    last_observations[t, i] = networks.flatten(timestep.observation)
-                running_return[i] += reward
-                running_length[i] += 1
-                if end:
-                    episode_returns.append(running_return[i])
-                    episode_lengths.append(running_length[i])
-                    running_return[i], running_length[i] = 0.0, 0
-                    timestep = first
-                b_rewards[t, i], b_discounts[t, i], b_ends[t, i] = reward, discount, end
-                next_rows.append(networks.flatten(timestep.observation))
-            obs = torch.stack(next_rows)
-    finally:
-        if executor is not None:
-            executor.shutdown()
-
-    b_episode_ends = torch.from_numpy(b_ends)
-    with torch.no_grad():
-        b_next_values = torch.empty(horizon, num_envs)
-        b_next_values[:-1] = b_values[1:]  # inside an episode V(s_{t+1}) is the next step's V
-        b_next_values[-1] = networks.value(obs)  # V(s_T) at the batch's cut
-        b_next_values[b_episode_ends] = 0.0  # after a physics error (discount 0 anyway)
-        if last_observations:  # V(last observation) at episode ends: bootstrap on truncation
-            index = tuple(torch.tensor(list(last_observations)).T)
-            b_next_values[index] = networks.value(torch.stack(list(last_observations.values())))
-
-    return Batch(
-        observations=b_obs,
-        actions=b_actions,
-        log_probs=b_log_probs,
-        values=b_values,
-        rewards=torch.from_numpy(b_rewards),
-        discounts=torch.from_numpy(b_discounts),
-        episode_ends=b_episode_ends,
-        next_values=b_next_values,
-        episode_returns=torch.tensor(episode_returns, dtype=torch.float64),
-        episode_lengths=torch.tensor(episode_lengths, dtype=torch.int64),
-        num_physics_errors=physics_errors,
+    rollout = collect_slots(
+        envs,
+        actor,
+        steps_per_env,
+        seeds,
+        recoverable_errors=recoverable_errors,
+        batcher=batcher,
     )
+    return merge_rollouts([rollout], actor.networks)
 
 
 class Collector(Protocol):
@@ -457,6 +568,26 @@ class Collector(Protocol):
     def close(self) -> None:
         """Releases the environments."""
         ...
+
+
+def share_branches(envs: Sequence[dm_env.Environment], threads: int | None) -> BranchBatcher | None:
+    """A `BranchBatcher` of ``threads`` threads shared by the environments' tasks.
+
+    None (no batcher) when ``threads`` is None.
+
+    Raises:
+      ValueError: an environment is not around a task that can share its branches
+        (``GraspStability.share_branches``).
+    """
+    if threads is None:
+        return None
+    tasks = [getattr(env, "task", None) for env in envs]
+    if not all(hasattr(task, "share_branches") for task in tasks):
+        raise ValueError("branch_threads needs environments around a GraspStability task")
+    batcher = BranchBatcher(threads)
+    for task in tasks:
+        task.share_branches(batcher)
+    return batcher
 
 
 class LocalCollector:
@@ -483,15 +614,7 @@ class LocalCollector:
         self._config = config
         self._recoverable_errors = recoverable_errors
         self._envs = [env_factory() for _ in range(config.num_envs)]
-        self._batcher = None if branch_threads is None else BranchBatcher(branch_threads)
-        if self._batcher is not None:
-            for env in self._envs:
-                task = getattr(env, "task", None)
-                if not hasattr(task, "share_branches"):
-                    raise ValueError(
-                        "branch_threads needs environments around a GraspStability task"
-                    )
-                task.share_branches(self._batcher)
+        self._batcher = share_branches(self._envs, branch_threads)
         self._spec = acme.make_environment_spec(self._envs[0])
         self._actor = PPOActor(make_networks(self._spec, config), mode="sample")
 

@@ -1,13 +1,14 @@
-"""Collection on Ray workers: `RayCollector`, `make_collector` and a throughput benchmark.
+"""Collection on Ray workers: `RayCollector` and `make_collector`.
 
 `RayCollector` holds the ``config.num_envs`` environment slots of a `LocalCollector`,
 split into contiguous blocks over ``num_workers`` Ray actors that each build their
 environments with the (picklable) ``env_factory``. Per batch the driver puts the policy
-variables into the object store once, every worker steps its slots following the recipe
-of `acting.collect_batch` (slot ``i`` is reseeded from ``batch_seeds(config.seed,
-batch_index, config.num_envs)[i]`` and draws its sampling noise from its own generator
-seeded from the same seed), and the driver concatenates the workers' results along the
-environment axis, in slot order, into one `Batch`.
+variables into the object store once, every worker steps its slots with
+`acting.collect_slots`, the function `collect_batch` runs over all slots (slot ``i`` is
+reseeded from ``batch_seeds(config.seed, batch_index, config.num_envs)[i]`` and draws its
+sampling noise from its own generator seeded from the same seed), and the driver merges
+the workers' `SlotRollout`s along the environment axis, in slot order, into one `Batch`
+(`acting.merge_rollouts`, as `collect_batch` does with its single rollout).
 
 Bit-identity with `LocalCollector`. The local collector evaluates the networks on the
 ``[num_envs, D]`` stack of one step's observations, and a float32 matmul over a smaller
@@ -57,8 +58,7 @@ import itertools
 import logging
 import math
 import os
-import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping
 from typing import TYPE_CHECKING, Any
 
 import acme
@@ -67,20 +67,19 @@ import numpy as np
 import torch
 
 from grab_suite.agents.ppo.acting import (
-    _ENV_STREAM,
-    _NOISE_STREAM,
     PHYSICS_ERRORS,
     Batch,
     Collector,
     LocalCollector,
     PPOActor,
+    SlotRollout,
     batch_seeds,
-    derive_seed,
-    reseed,
-    step_environment,
+    collect_slots,
+    merge_rollouts,
+    share_branches,
 )
 from grab_suite.agents.ppo.config import PPOConfig
-from grab_suite.agents.ppo.networks import PPONetworks, make_networks
+from grab_suite.agents.ppo.networks import make_networks
 
 if TYPE_CHECKING:
     import ray
@@ -137,166 +136,6 @@ def split_slots(num_envs: int, num_workers: int) -> tuple[range, ...]:
     return tuple(range(a, b) for a, b in itertools.pairwise(bounds))
 
 
-@dataclasses.dataclass(frozen=True)
-class _SlotBatch:
-    """What one worker collected for its slots ``[start, stop)``; the driver merges these.
-
-    Per-step tensors are ``[T, slots, ...]`` as in `Batch`. Unlike a `Batch`, it carries
-    the raw material of the values that need all slots' observations in one stack (see the
-    module docstring): the observations ``s_T`` at the batch's cut and the last
-    observation of every episode that ended by itself.
-    """
-
-    start: int
-    observations: torch.Tensor  # [T, k, D]
-    actions: torch.Tensor  # [T, k, A]
-    log_probs: torch.Tensor  # [T, k]
-    values: torch.Tensor  # [T, k]
-    rewards: torch.Tensor  # [T, k]
-    discounts: torch.Tensor  # [T, k]
-    episode_ends: torch.Tensor  # [T, k] bool
-    final_observations: torch.Tensor  # [k, D], s_T
-    # (t, global slot, last observation) of episodes that ended at step t (no error).
-    last_observations: tuple[tuple[int, int, torch.Tensor], ...]
-    # (t, global slot, undiscounted return, length) of every episode that ended.
-    episodes: tuple[tuple[int, int, float, int], ...]
-    num_physics_errors: int
-    elapsed_s: float
-
-
-def _collect_slots(
-    envs: Sequence[dm_env.Environment],
-    actor: PPOActor,
-    steps_per_env: int,
-    seeds: Sequence[int],
-    slots: range,
-    num_envs: int,
-    *,
-    exact: bool,
-    recoverable_errors: tuple[type[BaseException], ...],
-) -> _SlotBatch:
-    """`acting.collect_batch` for slots ``slots`` of a ``num_envs``-slot collector.
-
-    ``envs[j]`` and ``seeds[j]`` belong to slot ``slots[j]``. With ``exact`` the policy
-    sees a ``[num_envs, D]`` stack with these slots' rows filled (zeros elsewhere).
-    """
-    began = time.perf_counter()
-    networks = actor.networks
-    count, horizon = len(envs), steps_per_env
-    rows = slice(slots.start, slots.stop) if exact else slice(0, count)
-    stack_size = num_envs if exact else count
-    noise = []
-    timesteps = []
-    for env, seed in zip(envs, seeds):  # as in collect_batch: reseed, noise, reset
-        reseed(env, derive_seed(seed, _ENV_STREAM))
-        generator = torch.Generator().manual_seed(derive_seed(seed, _NOISE_STREAM))
-        noise.append(torch.randn(horizon, networks.action_size, generator=generator))
-        timesteps.append(env.reset())
-    b_noise = torch.zeros(horizon, stack_size, networks.action_size)
-    b_noise[:, rows] = torch.stack(noise, dim=1)
-    obs = torch.stack([networks.flatten(ts.observation) for ts in timesteps])
-    stack = torch.zeros(stack_size, networks.observation_size)
-
-    b_obs = torch.zeros(horizon, count, networks.observation_size)
-    b_actions = torch.zeros(horizon, count, networks.action_size)
-    b_log_probs = torch.zeros(horizon, count)
-    b_values = torch.zeros(horizon, count)
-    b_rewards = np.zeros((horizon, count), dtype=np.float32)
-    b_discounts = np.zeros((horizon, count), dtype=np.float32)
-    b_ends = np.zeros((horizon, count), dtype=bool)
-    last_observations: list[tuple[int, int, torch.Tensor]] = []
-    episodes: list[tuple[int, int, float, int]] = []
-    running_return = [0.0] * count
-    running_length = [0] * count
-    physics_errors = 0
-
-    for t in range(horizon):
-        stack[rows] = obs
-        step = actor.policy_step(stack, b_noise[t])
-        actions, log_probs, values = (x[rows] for x in step)
-        env_actions = networks.to_env_action(actions)
-        b_obs[t], b_actions[t], b_log_probs[t], b_values[t] = obs, actions, log_probs, values
-        next_rows: list[torch.Tensor] = []
-        for j, env in enumerate(envs):
-            slot = slots[j]
-            timestep, reward, discount, end = step_environment(
-                env, env_actions[j], recoverable_errors, slot=slot, step=t
-            )
-            if timestep is None:
-                physics_errors += 1
-            elif timestep.last():
-                last_observations.append((t, slot, networks.flatten(timestep.observation)))
-            running_return[j] += reward
-            running_length[j] += 1
-            if end:
-                episodes.append((t, slot, running_return[j], running_length[j]))
-                running_return[j], running_length[j] = 0.0, 0
-                timestep = env.reset()
-            b_rewards[t, j], b_discounts[t, j], b_ends[t, j] = reward, discount, end
-            next_rows.append(networks.flatten(timestep.observation))
-        obs = torch.stack(next_rows)
-
-    return _SlotBatch(
-        start=slots.start,
-        observations=b_obs,
-        actions=b_actions,
-        log_probs=b_log_probs,
-        values=b_values,
-        rewards=torch.from_numpy(b_rewards),
-        discounts=torch.from_numpy(b_discounts),
-        episode_ends=torch.from_numpy(b_ends),
-        final_observations=obs,
-        last_observations=tuple(last_observations),
-        episodes=tuple(episodes),
-        num_physics_errors=physics_errors,
-        elapsed_s=time.perf_counter() - began,
-    )
-
-
-def _merge(parts: Sequence[_SlotBatch], networks: PPONetworks) -> Batch:
-    """One `Batch` from the workers' parts (in slot order), as `collect_batch` builds it.
-
-    ``networks`` (holding the batch's policy variables) computes the next values that
-    need every slot: V(s_T) over the ``[num_envs, D]`` stack, and V(last observation) over
-    the stack of all episode ends in (step, slot) order.
-    """
-    parts = sorted(parts, key=lambda part: part.start)
-
-    def cat(name: str) -> torch.Tensor:
-        return torch.cat([getattr(part, name) for part in parts], dim=1)
-
-    b_values = cat("values")
-    b_episode_ends = cat("episode_ends")
-    horizon, num_envs = b_values.shape
-    final_observations = torch.cat([part.final_observations for part in parts])
-    last_observations = sorted(
-        (item for part in parts for item in part.last_observations), key=lambda x: x[:2]
-    )
-    episodes = sorted((item for part in parts for item in part.episodes), key=lambda x: x[:2])
-    with torch.no_grad():
-        b_next_values = torch.empty(horizon, num_envs)
-        b_next_values[:-1] = b_values[1:]  # inside an episode V(s_{t+1}) is the next step's V
-        b_next_values[-1] = networks.value(final_observations)  # V(s_T) at the batch's cut
-        b_next_values[b_episode_ends] = 0.0  # after a physics error (discount 0 anyway)
-        if last_observations:  # V(last observation) at episode ends: bootstrap on truncation
-            index = tuple(torch.tensor([item[:2] for item in last_observations]).T)
-            stacked = torch.stack([item[2] for item in last_observations])
-            b_next_values[index] = networks.value(stacked)
-    return Batch(
-        observations=cat("observations"),
-        actions=cat("actions"),
-        log_probs=cat("log_probs"),
-        values=b_values,
-        rewards=cat("rewards"),
-        discounts=cat("discounts"),
-        episode_ends=b_episode_ends,
-        next_values=b_next_values,
-        episode_returns=torch.tensor([item[2] for item in episodes], dtype=torch.float64),
-        episode_lengths=torch.tensor([item[3] for item in episodes], dtype=torch.int64),
-        num_physics_errors=sum(part.num_physics_errors for part in parts),
-    )
-
-
 class _Worker:
     """A Ray actor's state: the environments of some slots and a sampling actor."""
 
@@ -308,6 +147,7 @@ class _Worker:
         recoverable_errors: tuple[type[BaseException], ...],
         exact: bool,
         torch_threads: int | None,
+        branch_threads: int | None = None,
     ) -> None:
         if torch_threads is not None:
             torch.set_num_threads(torch_threads)
@@ -316,6 +156,7 @@ class _Worker:
         self._recoverable_errors = recoverable_errors
         self._exact = exact
         self._envs = [env_factory() for _ in slots]
+        self._batcher = share_branches(self._envs, branch_threads)
         self._spec = acme.make_environment_spec(self._envs[0])
         self._actor = PPOActor(make_networks(self._spec, config), mode="sample")
 
@@ -323,20 +164,21 @@ class _Worker:
         """The spec of this worker's first environment."""
         return self._spec
 
-    def collect(self, variables: Mapping[str, np.ndarray], batch_index: int) -> _SlotBatch:
+    def collect(self, variables: Mapping[str, np.ndarray], batch_index: int) -> SlotRollout:
         """This worker's slots of batch ``batch_index`` under ``variables``."""
         # Copies: arrays from Ray's object store are read-only.
         self._actor.networks.load_variables({k: np.array(v) for k, v in variables.items()})
         seeds = batch_seeds(self._config.seed, batch_index, self._config.num_envs)
-        return _collect_slots(
+        return collect_slots(
             self._envs,
             self._actor,
             self._config.steps_per_env,
             [seeds[i] for i in self._slots],
-            self._slots,
-            self._config.num_envs,
+            slots=self._slots,
+            num_envs=self._config.num_envs,
             exact=self._exact,
             recoverable_errors=self._recoverable_errors,
+            batcher=self._batcher,
         )
 
     def map_environments(self, function: Callable[[dm_env.Environment], Any]) -> list[Any]:
@@ -347,6 +189,8 @@ class _Worker:
         """Closes the environments."""
         for env in self._envs:
             env.close()
+        if self._batcher is not None:
+            self._batcher.close()
 
 
 def _init_ray(
@@ -496,6 +340,8 @@ class RayCollector:
         (bit-identical to `LocalCollector`); False evaluates each worker's own slots only.
       worker_cpus: Ray CPUs reserved per worker.
       torch_threads: torch intra-op threads in each worker (None leaves Ray's default).
+      branch_threads: threads of each worker's `BranchBatcher` (see `LocalCollector`);
+        None: each environment branches on its own.
       start_timeout_s: how long to wait for the workers to start (Ray queues actors
         that do not fit the free CPUs); None waits forever.
       ray_init_kwargs: extra `ray.init` arguments, overriding the defaults
@@ -521,6 +367,7 @@ class RayCollector:
         exact: bool = True,
         worker_cpus: float = 1.0,
         torch_threads: int | None = 1,
+        branch_threads: int | None = None,
         ray_init_kwargs: Mapping[str, Any] | None = None,
         start_timeout_s: float | None = DEFAULT_START_TIMEOUT_S,
     ) -> None:
@@ -536,6 +383,7 @@ class RayCollector:
         self._exact = exact
         self._worker_cpus = worker_cpus
         self._torch_threads = torch_threads
+        self._branch_threads = branch_threads
         self._restarts = 0
         self._worker_times: tuple[float, ...] = ()
         self._closed = False
@@ -578,6 +426,7 @@ class RayCollector:
             self._recoverable_errors,
             self._exact,
             self._torch_threads,
+            self._branch_threads,
         )
 
     def _replace_worker(self, index: int) -> None:
@@ -636,7 +485,7 @@ class RayCollector:
             worker.collect.remote(variables_ref, batch_index): index
             for index, worker in enumerate(self._workers)
         }
-        parts: dict[int, _SlotBatch] = {}
+        parts: dict[int, SlotRollout] = {}
         restarts = 0
         while pending:
             (ready,), _ = ray.wait(list(pending), num_returns=1)
@@ -663,7 +512,7 @@ class RayCollector:
                 pending[self._workers[index].collect.remote(variables_ref, batch_index)] = index
         ordered = [parts[index] for index in range(len(self._workers))]
         self._worker_times = tuple(part.elapsed_s for part in ordered)
-        return _merge(ordered, self._networks)
+        return merge_rollouts(ordered, self._networks)
 
     def map_environments(self, function: Callable[[dm_env.Environment], Any]) -> list[Any]:
         """``function(env)`` for every slot's environment, in slot order (on the workers).
@@ -700,22 +549,30 @@ def make_collector(
     ray_address: str | None = None,
     *,
     recoverable_errors: tuple[type[BaseException], ...] = PHYSICS_ERRORS,
+    branch_threads: int | None = None,
     **ray_kwargs: Any,
 ) -> Collector:
     """`LocalCollector` for ``workers <= 1`` without an address, else `RayCollector`.
 
     With a ``ray_address`` and ``workers <= 1`` the collector runs one worker on the
-    cluster. ``ray_kwargs`` (``max_restarts``, ``exact``, ``worker_cpus``, ...) go to
+    cluster. ``branch_threads`` goes to either (each worker batches its own slots'
+    branches); ``ray_kwargs`` (``max_restarts``, ``exact``, ``worker_cpus``, ...) go to
     `RayCollector` and are ignored by the local collector.
     """
     if workers <= 1 and ray_address is None:
-        return LocalCollector(env_factory, config, recoverable_errors=recoverable_errors)
+        return LocalCollector(
+            env_factory,
+            config,
+            recoverable_errors=recoverable_errors,
+            branch_threads=branch_threads,
+        )
     return RayCollector(
         env_factory,
         config,
         num_workers=max(1, workers),
         ray_address=ray_address,
         recoverable_errors=recoverable_errors,
+        branch_threads=branch_threads,
         **ray_kwargs,
     )
 
