@@ -2,7 +2,8 @@
 
 ``run_actor`` replays every usable episode of a split once, in id order, with
 an acme ``Actor`` driving a residual-action task, and records the task's
-``episode_metrics``. ``compare`` sets a controller's records beside the
+``episode_metrics`` (through ``grab_suite.replay``, the engine the baseline
+study runs on too). ``compare`` sets a controller's records beside the
 baseline's (the zero residual, i.e. the initial forces held constant) and the
 constant-force overgrip sweep:
 
@@ -26,23 +27,29 @@ from __future__ import annotations
 import dataclasses
 import os
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
-import acme
 import numpy as np
 from scipy import stats
-from tqdm import tqdm
 
 from grab_suite import fileio
-from grab_suite.data import Episode, load_episodes
-from grab_suite.transfer import is_usable
+from grab_suite.data import Episode
+from grab_suite.replay import (
+    ActorFactory,
+    BaselineActor,
+    EpisodeResult,
+    ReplayJob,
+    ReplaySetup,
+    replay_episodes,
+)
+from grab_suite.transfer import usable_episodes
 
 __all__ = [
     "ActorFactory",
     "BaselineActor",
     "EpisodeResult",
     "compare",
+    "domain_episodes",
     "evaluate_controllers",
     "format_pct",
     "pareto_curve",
@@ -51,108 +58,27 @@ __all__ = [
     "write_evaluation_report",
 ]
 
-ActorFactory = Callable[[acme.specs.EnvironmentSpec], acme.core.Actor]
-
 # Resamples of the bootstrap confidence interval (scipy.stats.bootstrap).
 _BOOTSTRAP_RESAMPLES = 10_000
 
 
-@dataclasses.dataclass(frozen=True)
-class EpisodeResult:
-    """One episode under one controller (the task's ``episode_metrics`` and more)."""
-
-    episode_id: str
-    object_name: str
-    subject: str
-    intent: str
-    stable_duration_s: float
-    relative_duration: float
-    held_to_end: bool
-    mean_grip_force_N: float
-    physics_diverged: bool
-    episode_return: float
-    steps: int
-
-
-class BaselineActor(acme.core.Actor):
-    """The constant-force baseline: a zero residual (the initial forces held)."""
-
-    def __init__(self, spec: acme.specs.EnvironmentSpec) -> None:
-        self._zero = np.zeros(spec.actions.shape, dtype=spec.actions.dtype)
-
-    def select_action(self, observation: Any) -> np.ndarray:
-        return self._zero.copy()
-
-    def observe_first(self, timestep) -> None:
-        pass
-
-    def observe(self, action, next_timestep) -> None:
-        pass
-
-    def update(self, wait: bool = False) -> None:
-        pass
-
-
-def _run_chunk(
-    make_actor: ActorFactory,
+def domain_episodes(
     domain: str,
-    task: str,
-    episodes: list[Episode],
-    task_kwargs: Mapping[str, Any],
-    wrap: Callable[[Any], Any] | None = None,
-    action_mode: str = "residual",
-) -> list[EpisodeResult]:
+    source: str | os.PathLike[str] | Sequence[Episode] | None = None,
+    *,
+    split: str = "test",
+    max_episodes: int | None = None,
+) -> list[Episode]:
+    """The episodes a domain's evaluation replays: ``usable_episodes`` of its objects.
+
+    Transferred and usable, sorted by id, of the domain's object (``all``: the
+    suite's objects), the first ``max_episodes`` of them if given.
+    """
     from grab_suite import suite
 
-    try:  # one thread per worker process: the workers are the parallelism
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:  # pragma: no cover - torch is a dependency
-        pass
-    env = suite.load(
-        domain,
-        task,
-        task_kwargs={
-            **task_kwargs,
-            "episodes": episodes,
-            "action_mode": action_mode,
-            "random": 0,
-        },
-    )
-    if wrap is not None:
-        env = wrap(env)
-    actor = make_actor(acme.make_environment_spec(env))
-    results = []
-    for episode in episodes:
-        env.task.select_episode(episode.id)
-        timestep = env.reset()
-        actor.observe_first(timestep)
-        total, steps = 0.0, 0
-        while not timestep.last():
-            action = actor.select_action(timestep.observation)
-            timestep = env.step(action)
-            actor.observe(action, next_timestep=timestep)
-            total += float(timestep.reward)
-            steps += 1
-        m = env.task.episode_metrics
-        results.append(
-            EpisodeResult(
-                episode_id=episode.id,
-                object_name=episode.object_name,
-                subject=episode.subject,
-                intent=episode.intent,
-                stable_duration_s=float(m["stable_duration_s"]),
-                relative_duration=float(m["relative_duration"]),
-                held_to_end=bool(m["held_to_end"]),
-                mean_grip_force_N=float(m["mean_grip_force_N"]),
-                physics_diverged=bool(m["physics_diverged"]),
-                episode_return=total,
-                steps=steps,
-            )
-        )
-    env.close()
-    return results
+    objects = set(suite.OBJECT_DOMAINS) if domain == "all" else {domain}
+    episodes = [e for e in usable_episodes(source, split=split) if e.object_name in objects]
+    return episodes if max_episodes is None else episodes[:max_episodes]
 
 
 def run_actor(
@@ -189,46 +115,21 @@ def run_actor(
     Returns:
       One ``EpisodeResult`` per episode, sorted by episode id.
     """
-    from grab_suite import suite
-
-    if source is None or isinstance(source, (str, os.PathLike)):
-        source = load_episodes(source, split=split)
-    objects = set(suite.OBJECT_DOMAINS) if domain == "all" else {domain}
-    episodes = sorted(
-        (e for e in source if is_usable(e) and e.object_name in objects), key=lambda e: e.id
-    )
-    if max_episodes is not None:
-        episodes = episodes[:max_episodes]
+    episodes = domain_episodes(domain, source, split=split, max_episodes=max_episodes)
     if not episodes:
         raise ValueError(f"no usable episodes to evaluate for domain {domain!r}, split {split!r}")
-    kwargs = dict(task_kwargs or {})
-    clash = sorted({"episodes", "action_mode", "random"} & set(kwargs))
-    if clash:
-        raise TypeError(f"run_actor sets task_kwargs {clash} itself")
-    # Chunks of consecutive episodes keep one subject's or object's model
-    # compiled across them.
-    n_chunks = max(1, min(len(episodes), 4 * workers))
-    chunks = [list(c) for c in np.array_split(np.array(episodes, dtype=object), n_chunks)]
-    bar = tqdm(total=len(episodes), desc="evaluate", unit="ep", disable=not progress)
-    results: list[EpisodeResult] = []
-    if workers <= 1:
-        for chunk in chunks:
-            results += _run_chunk(make_actor, domain, task, chunk, kwargs, wrap, action_mode)
-            bar.update(len(chunk))
-    else:
-        with ProcessPoolExecutor(workers) as pool:
-            futures = [
-                (
-                    pool.submit(_run_chunk, make_actor, domain, task, c, kwargs, wrap, action_mode),
-                    len(c),
-                )
-                for c in chunks
-            ]
-            for future, n in futures:
-                results += future.result()
-                bar.update(n)
-    bar.close()
-    return sorted(results, key=lambda r: r.episode_id)
+    setup = ReplaySetup(
+        make_actor,
+        task=task,
+        domain=domain,
+        task_kwargs=dict(task_kwargs or {}),
+        wrap=wrap,
+        action_mode=action_mode,
+    )
+    (outcome,) = replay_episodes(
+        [ReplayJob(setup, episodes)], workers=workers, progress=progress, desc="evaluate"
+    )
+    return outcome.results
 
 
 def pareto_curve(sweep: Mapping[float, Sequence[Any]]) -> tuple[np.ndarray, np.ndarray]:
@@ -399,17 +300,11 @@ def evaluate_controllers(
       ``{split: {"baseline": [...], "sweep": {o: [...]}, "results": {name: [...]},
       "comparison": {name: compare(...)}}}``.
     """
-    from grab_suite import suite
     from grab_suite.analysis.baseline import run_baseline
 
     out: dict[str, Any] = {}
     for split in splits:
-        episodes = load_episodes(source, split=split)
-        objects = set(suite.OBJECT_DOMAINS) if domain == "all" else {domain}
-        episodes = sorted(
-            (e for e in episodes if is_usable(e) and e.object_name in objects),
-            key=lambda e: e.id,
-        )[:max_episodes]
+        episodes = domain_episodes(domain, source, split=split, max_episodes=max_episodes)
         sweep = _records_by_overgrip(
             run_baseline(episodes, overgrips=overgrips, workers=workers, progress=progress)
         )

@@ -31,22 +31,21 @@ import dataclasses
 import logging
 import os
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
 from scipy import stats
-from tqdm import tqdm
 
 from grab_suite import fileio, physics_defaults
-from grab_suite.data import Episode, load_episodes
-from grab_suite.transfer import (
-    DEFAULT_OVERGRIP,
-    TransferConfig,
-    is_usable,
-    transfer_episodes,
-    transfer_key,
+from grab_suite.data import Episode
+from grab_suite.replay import (
+    BaselineActor,
+    EpisodeResult,
+    ReplayJob,
+    ReplaySetup,
+    replay_episodes,
 )
+from grab_suite.transfer import DEFAULT_OVERGRIP, TransferConfig, usable_episodes
 
 __all__ = [
     "THESIS",
@@ -103,85 +102,34 @@ class BaselineRecord:
     infeasible_at: tuple[float, ...] = ()
 
 
-def _transfer_at(
-    episodes: list[Episode],
-    overgrip: float,
-    config: TransferConfig,
-    params: physics_defaults.PhysicsParameters,
-) -> list[Episode]:
-    """The episodes transferred at ``overgrip`` (a stored transfer of that key is kept)."""
-    at = dataclasses.replace(config, overgrip=float(overgrip))
-    key = transfer_key(at, params)
-    todo = [e for e in episodes if not (e.transfer_key == key and e.transferred)]
-    done = {e.id: e for e in transfer_episodes(todo, at, params, workers=1, progress=False)}
-    return [done.get(e.id, e) for e in episodes]
-
-
-def _run_object(
-    episodes: list[Episode],
-    overgrip: float,
-    config: TransferConfig,
-    params: physics_defaults.PhysicsParameters,
-) -> tuple[list[BaselineRecord], dict[str, str]]:
-    """Transfers one object's episodes at ``overgrip`` and replays the feasible ones.
-
-    Returns the records and, for each episode infeasible at ``overgrip``, the reason.
-    """
-    from grab_suite import suite
-
-    transferred = _transfer_at(episodes, overgrip, config, params)
-    infeasible = {
-        e.id: e.metadata.get("transfer", {}).get("reason", "")
-        for e in transferred
-        if not (e.transferred and is_usable(e))
-    }
-    feasible = [e for e in transferred if e.id not in infeasible]
-    if not feasible:
-        return [], infeasible
-    env = suite.load(
-        feasible[0].object_name,
-        "stabilize_constant_noslip",
-        task_kwargs={"episodes": feasible, "random": 0, "physics_params": params},
+def _record(
+    result: EpisodeResult, episode: Episode, overgrip: float, transfer: dict[str, Any]
+) -> BaselineRecord:
+    """The baseline record of one replay of ``episode`` transferred at ``overgrip``."""
+    after = transfer.get("fingers_in_contact_after")
+    return BaselineRecord(
+        episode_id=episode.id,
+        object_name=episode.object_name,
+        subject=episode.subject,
+        intent=episode.intent,
+        source=episode.source,
+        overgrip=float(overgrip),
+        stable_duration_s=result.stable_duration_s,
+        relative_duration=result.relative_duration,
+        held_to_end=result.held_to_end,
+        n_initial_contacts=len(after)
+        if after is not None
+        else int(np.sum(episode.fingers_in_contact)),
+        episode_length_s=episode.duration_s,
+        max_linear_acceleration_m_s2=float(
+            episode.metadata.get("max_linear_acceleration_m_s2", np.nan)
+        ),
+        max_angular_acceleration_rad_s2=float(
+            episode.metadata.get("max_angular_acceleration_rad_s2", np.nan)
+        ),
+        mean_grip_force_N=result.mean_grip_force_N,
+        transfer_normal_force_N=float(transfer.get("total_normal_force_N", np.nan)),
     )
-    task = env.task
-    records = []
-    for episode in feasible:
-        task.select_episode(episode.id)
-        timestep = env.reset()
-        # The task holds the episode's own (transferred at this overgrip) forces.
-        action = task.initial_joint_forces
-        while not timestep.last():
-            timestep = env.step(action)
-        m = task.episode_metrics
-        info = episode.metadata.get("transfer", {})
-        after = info.get("fingers_in_contact_after")
-        records.append(
-            BaselineRecord(
-                episode_id=episode.id,
-                object_name=episode.object_name,
-                subject=episode.subject,
-                intent=episode.intent,
-                source=episode.source,
-                overgrip=float(overgrip),
-                stable_duration_s=m["stable_duration_s"],
-                relative_duration=m["relative_duration"],
-                held_to_end=m["held_to_end"],
-                n_initial_contacts=len(after)
-                if after is not None
-                else int(np.sum(episode.fingers_in_contact)),
-                episode_length_s=episode.duration_s,
-                max_linear_acceleration_m_s2=float(
-                    episode.metadata.get("max_linear_acceleration_m_s2", np.nan)
-                ),
-                max_angular_acceleration_rad_s2=float(
-                    episode.metadata.get("max_angular_acceleration_rad_s2", np.nan)
-                ),
-                mean_grip_force_N=m["mean_grip_force_N"],
-                transfer_normal_force_N=float(info.get("total_normal_force_N", np.nan)),
-            )
-        )
-    env.close()
-    return records, infeasible
 
 
 def run_baseline(
@@ -219,42 +167,39 @@ def run_baseline(
         raise ValueError("overgrips is empty")
     for o in overgrips:
         dataclasses.replace(config, overgrip=o)  # ValueError unless o >= 1
-    if source is None or isinstance(source, (str, os.PathLike)):
-        source = load_episodes(source, split=split)
-    episodes = [e for e in source if is_usable(e) and e.transferred]
+    episodes = usable_episodes(source, split=split)
     if max_episodes is not None:
         episodes = episodes[:max_episodes]
     if not episodes:
         raise ValueError("no transferred, usable episodes to run (run `grab-suite transfer`)")
-    groups: dict[str, list[Episode]] = collections.defaultdict(list)
-    for e in episodes:
-        groups[e.object_name].append(e)
-    units = [(g, o) for g in groups.values() for o in overgrips]
-    bar = tqdm(
-        total=len(episodes) * len(overgrips), desc="baseline", unit="ep", disable=not progress
-    )
+    # Each overgrip is a job: transfer at it, then hold the transferred forces
+    # (a zero residual), one environment per object.
+    jobs = [
+        ReplayJob(
+            ReplaySetup(
+                BaselineActor,
+                task="stabilize_constant_noslip",
+                domain=None,
+                task_kwargs={"physics_params": params},
+                transfer=dataclasses.replace(config, overgrip=o),
+                params=params,
+            ),
+            episodes,
+        )
+        for o in overgrips
+    ]
+    outcomes = replay_episodes(jobs, workers=workers, progress=progress, desc="baseline")
+    by_id = {e.id: e for e in episodes}
     records: list[BaselineRecord] = []
     failed: dict[str, list[float]] = collections.defaultdict(list)
-
-    def collect(result: tuple[list[BaselineRecord], dict[str, str]], o: float, n: int) -> None:
-        rs, infeasible = result
-        records.extend(rs)
-        for episode_id, reason in infeasible.items():
+    for o, outcome in zip(overgrips, outcomes):
+        records += [
+            _record(r, by_id[r.episode_id], o, outcome.transfers[r.episode_id])
+            for r in outcome.results
+        ]
+        for episode_id, reason in outcome.infeasible.items():
             failed[episode_id].append(o)
             log.info("overgrip %g: transfer of %s infeasible: %s", o, episode_id, reason)
-        bar.update(n)
-
-    if workers <= 1:
-        for g, o in units:
-            collect(_run_object(g, o, config, params), o, len(g))
-    else:
-        with ProcessPoolExecutor(workers) as pool:
-            futures = [
-                (pool.submit(_run_object, g, o, config, params), o, len(g)) for g, o in units
-            ]
-            for future, o, n in futures:
-                collect(future.result(), o, n)
-    bar.close()
     lost = sorted({e.id for e in episodes} - {r.episode_id for r in records})
     if lost:
         log.warning(
