@@ -40,6 +40,7 @@ _log = logging.getLogger(__name__)
 __all__ = [
     "NoslipCost",
     "PredictionCost",
+    "ResetCost",
     "SignalCost",
     "SlipStepCost",
     "StepThroughput",
@@ -48,6 +49,7 @@ __all__ = [
     "noslip_cost",
     "prediction_cost",
     "prediction_thread_speedup",
+    "reset_cost",
     "signal_cost",
     "slip_step_cost",
     "step_throughput",
@@ -150,6 +152,63 @@ def step_throughput(
         env_physics_steps_per_s=physics_steps / env_best,
         env_steps_per_s=n_steps / env_best,
         reset_ms=1e3 * reset_best,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class ResetCost:
+    """What a reset costs when it brings another hand and object (ms, medians).
+
+    ``recompile_ms``: generating the XML and compiling it (``model_cache_size=0``,
+    composer's way); ``cached_xml_ms``: compiling the pair's cached XML (its
+    ``Physics`` not kept); ``cached_model_ms``: reusing its kept ``Physics``;
+    ``same_model_ms``: the next episode of the same pair (no model change).
+    """
+
+    task: str
+    recompile_ms: float
+    cached_xml_ms: float
+    cached_model_ms: float
+    same_model_ms: float
+
+
+def reset_cost(
+    domain: str = "all", task: str = "stabilize_constant", *, resets: int = 24, split: str = "test"
+) -> ResetCost:
+    """Times resets that alternate between two (subject, object) pairs.
+
+    The episodes differ in subject and object, so that every reset but the
+    same-model ones changes the model. Each cache setting runs in its own
+    environment (cache sizes 0, 1 and the default); the first two resets of
+    each are not timed.
+    """
+    from grab_suite.environment import DEFAULT_MODEL_CACHE_SIZE
+
+    def median_ms(size: int, same: bool) -> float:
+        env = suite.load(
+            domain,
+            task,
+            task_kwargs={"random": 0, "split": split},
+            environment_kwargs={"model_cache_size": size},
+        )
+        episodes = env.task.episodes
+        a = episodes[0]
+        b = next(e for e in episodes if e.subject != a.subject and e.object_name != a.object_name)
+        times = []
+        for i in range(resets + 2):
+            env.task.select_episode(a.id if same or i % 2 else b.id)
+            began = time.perf_counter()
+            env.reset()
+            times.append(time.perf_counter() - began)
+        env.close()
+        return 1e3 * float(np.median(times[2:]))
+
+    return ResetCost(
+        task=task,
+        recompile_ms=median_ms(0, same=False),
+        cached_xml_ms=median_ms(1, same=False),
+        cached_model_ms=median_ms(DEFAULT_MODEL_CACHE_SIZE, same=False),
+        same_model_ms=median_ms(DEFAULT_MODEL_CACHE_SIZE, same=True),
     )
 
 
@@ -367,6 +426,7 @@ def collection_throughput(
     ray_address: str | None = None,
     worker_cpus: float = 1.0,
     torch_threads: int | None = 1,
+    warmup_batches: int = 0,
 ) -> list[dict[str, Any]]:
     """Environment steps per second of collection, locally and on Ray, side by side.
 
@@ -387,6 +447,8 @@ def collection_throughput(
       worker_cpus: Ray CPUs reserved per worker.
       torch_threads: torch intra-op threads of this process (restored afterwards) and
         of the workers; None leaves them alone.
+      warmup_batches: untimed batches (collect and learn) before the timed ones, so
+        that the environments' model caches and the policy are past a fresh start.
 
     Returns:
       One row per collector: ``collector`` ("local" or "ray"), ``workers`` (0 for
@@ -402,6 +464,8 @@ def collection_throughput(
     """
     if any(workers < 1 for workers in workers_list):
         raise ValueError(f"workers_list must hold positive worker counts, got {workers_list}")
+    if warmup_batches < 0:
+        raise ValueError(f"warmup_batches must be >= 0, got {warmup_batches}")
     ray_started = False
     if workers_list:
         num_cpus = max(1, math.ceil(max(workers_list) * worker_cpus))
@@ -430,16 +494,20 @@ def collection_throughput(
             collect_times, learn_times, worker_times = [], [], []
             identical = True
             try:
-                for index in range(batches):
+                for index in range(warmup_batches + batches):
                     (variables,) = learner.get_variables([POLICY_VARIABLES])
                     began = time.perf_counter()
                     batch = collector.collect(variables, index)
-                    collect_times.append(time.perf_counter() - began)
-                    if isinstance(collector, distributed.RayCollector):
+                    collected = time.perf_counter() - began
+                    timed = index >= warmup_batches
+                    if timed:
+                        collect_times.append(collected)
+                    if timed and isinstance(collector, distributed.RayCollector):
                         worker_times.append(max(collector.worker_times_s))
                     began = time.perf_counter()
                     learner.learn(batch)
-                    learn_times.append(time.perf_counter() - began)
+                    if timed:
+                        learn_times.append(time.perf_counter() - began)
                     if workers == 0:
                         reference.append(batch)
                     else:
@@ -455,6 +523,7 @@ def collection_throughput(
                     "num_envs": config.num_envs,
                     "batch_size": config.batch_size,
                     "batches": batches,
+                    "warmup_batches": warmup_batches,
                     "setup_s": setup,
                     "collect_s": float(np.mean(collect_times)),
                     "env_steps_per_s": config.batch_size * batches / sum(collect_times),

@@ -52,6 +52,7 @@ def _int_at_least(minimum: int, why: str = "") -> Callable[[str], int]:
 
 
 _positive = _int_at_least(1)
+_non_negative = _int_at_least(0)
 _evaluation_episodes = _int_at_least(
     MIN_EVALUATION_EPISODES, " (the confidence interval and correlation need two episodes)"
 )
@@ -83,6 +84,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from grab_suite.benchmarking import (
         noslip_cost,
         prediction_cost,
+        reset_cost,
         signal_cost,
         step_throughput,
     )
@@ -129,6 +131,16 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     print(f"ratio env/raw without slip: {without.ratio:.3f} (goal >= 0.85)")
     print(f"ratio env/raw with slip: {with_slip.ratio:.3f}")
     print(f"reset: {without.reset_ms:.1f} ms without slip (goal < 50 ms)")
+    r = reset_cost(args.slip_domain, noslip.removesuffix("_noslip"))
+    print(
+        f"reset to another hand and object ({args.slip_domain}, {r.task}): recompiled "
+        f"{r.recompile_ms:.1f} ms, from the cached XML {r.cached_xml_ms:.1f} ms, cached "
+        f"model {r.cached_model_ms:.1f} ms; same model {r.same_model_ms:.1f} ms"
+    )
+    figures["reset_ms_recompiled"] = r.recompile_ms
+    figures["reset_ms_cached_xml"] = r.cached_xml_ms
+    figures["reset_ms_cached_model"] = r.cached_model_ms
+    figures["reset_ms_same_model"] = r.same_model_ms
     print(f"{without.substeps} physics substeps per env step")
     n = noslip_cost(
         args.domain, noslip, n_steps=args.steps * without.substeps, repeats=args.repeats
@@ -221,11 +233,12 @@ def _bench_slip_throughput(args: argparse.Namespace) -> dict[str, float]:
         config,
         workers_list=(1, 2),
         batches=args.train_batches,
+        warmup_batches=args.train_warmup,
     )
     rate = {row["workers"]: row["train_steps_per_s"] for row in rows}
     print(
         f"PPO training with slip (the default run: {config.num_envs} environments, batch "
-        f"{config.batch_size}, "
+        f"{config.batch_size}, {args.train_batches} timed after {args.train_warmup}, "
         f"collect + learn): {rate[0]:.0f} steps/s local, {rate[1]:.0f} on 1 Ray worker, "
         f"{rate[2]:.0f} on 2, speedup {rate[2] / rate[1]:.2f} (goal >= 1.7)"
     )
@@ -779,6 +792,12 @@ def _parser() -> argparse.ArgumentParser:
         "--train-steps", type=_positive, default=64, help="PPO steps per environment and batch"
     )
     p.add_argument("--train-batches", type=_positive, default=2, help="PPO batches timed")
+    p.add_argument(
+        "--train-warmup",
+        type=_non_negative,
+        default=1,
+        help="PPO batches run before the timed ones (model caches, a policy past its start)",
+    )
     p.set_defaults(fn=_cmd_bench)
 
     p = sub.add_parser(

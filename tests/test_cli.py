@@ -103,7 +103,7 @@ def test_bench_prints_ratio(capsys, tmp_path):
     path = tmp_path / "bench.json"
     args = ["bench", "--steps", "20", "--repeats", "1", "--json", str(path), "--episodes", "1"]
     small = ["--fidelity-every", "100", "--train-envs", "2", "--train-steps", "8"]
-    assert cli.main([*args, *small, "--train-batches", "1"]) == 0
+    assert cli.main([*args, *small, "--train-batches", "1", "--train-warmup", "0"]) == 0
     out = capsys.readouterr().out
     figures = json.loads(path.read_text())
     for key in (
@@ -116,6 +116,10 @@ def test_bench_prints_ratio(capsys, tmp_path):
         "train_steps_per_s_1_worker",
         "train_steps_per_s_2_workers",
         "thesis_budget_hours_estimate",
+        "reset_ms_recompiled",
+        "reset_ms_cached_xml",
+        "reset_ms_cached_model",
+        "reset_ms_same_model",
     ):
         assert np.isfinite(figures[key]) and figures[key] >= 0, key
     assert 0 <= figures["default_prediction_agreement"] <= 1
