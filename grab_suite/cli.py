@@ -259,6 +259,49 @@ def _bench_slip_throughput(args: argparse.Namespace) -> dict[str, float]:
 _THESIS_BUDGET_STEPS = 500 * 16384
 
 
+def _cmd_distill_slip(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from grab_suite import fileio
+    from grab_suite.analysis.distillation import collect_samples, train_distilled
+    from grab_suite.analysis.prediction_fidelity import fidelity_table, measure_fidelity
+    from grab_suite.observables import PredictionConfig
+
+    data = collect_samples(split=args.split, every=args.every, workers=args.workers)
+    print(
+        f"{len(data.features)} states with contact from {len(set(data.episode_ids))} "
+        f"{args.split} episodes, {data.features.shape[1]} features"
+    )
+    predictor, losses = train_distilled(
+        data, hidden=args.hidden, epochs=args.epochs, seed=args.seed
+    )
+    out = predictor.save(args.out)
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot(np.arange(1, len(losses) + 1), losses)
+    ax.set(xlabel="epoch", ylabel="training loss", yscale="log", title="slip distillation")
+    curve = fileio.write_figure(Path(out).with_suffix(".loss.png"), fig)
+    plt.close(fig)
+    print(f"predictor written to {out}; loss curve {curve} (last {losses[-1]:.4f})")
+    if args.fidelity_every:
+        option = PredictionConfig("distilled", learned=str(out), skip_without_contact=True)
+        traces = measure_fidelity(
+            options={"distilled": option}, every=args.fidelity_every, workers=args.workers
+        )
+        for row in fidelity_table(traces):
+            print(
+                f"against exact under {row.controller} ({len(traces) // 2} test episodes): "
+                f"agreement {row.agreement:.4f} (on slips {row.slip_agreement:.3f}), time "
+                f"error {row.time_error_ms:.2f} ms, cost {row.cost_ratio:.3f} of exact"
+            )
+    return 0
+
+
 def _cmd_experiment(args: argparse.Namespace) -> int:
     from grab_suite.experiment import print_summary, run_experiment
 
@@ -799,6 +842,25 @@ def _parser() -> argparse.ArgumentParser:
         help="PPO batches run before the timed ones (model caches, a policy past its start)",
     )
     p.set_defaults(fn=_cmd_bench)
+
+    p = sub.add_parser(
+        "distill-slip",
+        help="train a network on the exact slip branch's outputs (the distilled preset)",
+    )
+    p.add_argument("--out", required=True, help="the predictor's .npz")
+    p.add_argument("--split", default="train", help="episodes it learns from")
+    p.add_argument("--every", type=_positive, default=4, help="one episode in this many")
+    p.add_argument("--epochs", type=_positive, default=40)
+    p.add_argument("--hidden", type=_positive, default=128, help="units per hidden layer")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=_positive, default=2)
+    p.add_argument(
+        "--fidelity-every",
+        type=_non_negative,
+        default=4,
+        help="then measure it against exact on one test episode in this many (0: not)",
+    )
+    p.set_defaults(fn=_cmd_distill_slip)
 
     p = sub.add_parser(
         "experiment", help="the main job on the embedded data; prints the report folder"

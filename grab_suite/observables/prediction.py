@@ -42,7 +42,9 @@ import copy
 import dataclasses
 import math
 import numbers
+import os
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 import mujoco
@@ -54,6 +56,7 @@ from grab_suite.observables.slip import Detector, first_flag, resolve_detector
 
 __all__ = [
     "CONTROL_SPEC",
+    "DISTILLED_FILE",
     "PREDICTION_PRESETS",
     "STATE_SPEC",
     "BranchInputs",
@@ -89,6 +92,10 @@ class PredictionConfig:
       skip_without_contact: Make no branch while no segment touches the
         object: every time reads "none" (the loss prediction, where it is
         observed, still branches).
+      learned: A distilled predictor file (``grab_suite.observables.distilled``):
+        no branch is made, a network trained on the exact branch's outputs
+        predicts the times from the branch's inputs. It predicts slip only
+        (the ``loss_prediction`` observable needs a branch).
     """
 
     name: str = "custom"
@@ -97,6 +104,7 @@ class PredictionConfig:
     early_stop: bool = False
     chunk_steps: int = 20
     skip_without_contact: bool = False
+    learned: str | None = None
 
     def __post_init__(self) -> None:
         for field in ("every", "timestep_factor", "chunk_steps"):
@@ -111,6 +119,17 @@ class PredictionConfig:
                 raise ValueError(
                     f"PredictionConfig.{field} must be True or False, got {getattr(self, field)!r}"
                 )
+        if self.learned is not None:
+            if not isinstance(self.learned, (str, os.PathLike)):
+                raise ValueError(
+                    f"PredictionConfig.learned must be a file path, got {self.learned!r}"
+                )
+            object.__setattr__(self, "learned", os.fspath(self.learned))
+            if self.timestep_factor != 1 or self.early_stop:
+                raise ValueError(
+                    "PredictionConfig.learned makes no branch: timestep_factor and early_stop "
+                    "do not apply"
+                )
 
     @property
     def exact(self) -> bool:
@@ -120,8 +139,12 @@ class PredictionConfig:
             and self.timestep_factor == 1
             and not self.early_stop
             and not (self.skip_without_contact)
+            and self.learned is None
         )
 
+
+# The distilled predictor shipped with the suite (grab_suite.analysis.distillation).
+DISTILLED_FILE = Path(__file__).resolve().parent.parent / "pretrained" / "slip_distilled.npz"
 
 # The measured fidelity of each preset against ``exact`` is in docs/tasks.md
 # ("Prediction cost and fidelity").
@@ -135,6 +158,12 @@ PREDICTION_PRESETS: Mapping[str, PredictionConfig] = {
     # agrees with "exact" on 99.1% of segment-steps with a 1.0-2.2 ms mean
     # time error, for 13% of its prediction cost (docs/tasks.md).
     "fast": PredictionConfig("fast", every=4, timestep_factor=2, skip_without_contact=True),
+    # No branch: the network distilled from "exact" on train episodes
+    # (grab-suite distill-slip), for the registered tasks' full preset and
+    # thesis detector; a prediction at every control step.
+    "distilled": PredictionConfig(
+        "distilled", learned=os.fspath(DISTILLED_FILE), skip_without_contact=True
+    ),
 }
 
 
@@ -548,6 +577,17 @@ class PredictionSchedule:
         self._substeps = int(substeps)
         self._carried: tuple[int, np.ndarray, int] | None = None
         self.branches = 0  # branches made since the last reset
+        self._learned = None
+        if config.learned is not None:
+            from grab_suite.observables.distilled import load_distilled
+
+            self._learned = load_distilled(config.learned)
+            self._learned.check(
+                predictor.model,
+                len(predictor.columns.distance),
+                predictor.horizon,
+                predictor.detector.name,
+            )
 
     @property
     def config(self) -> PredictionConfig:
@@ -591,6 +631,11 @@ class PredictionSchedule:
           need_loss: Whether the loss prediction is observed (a branch is then
             made even without contact, and an early stop waits for the loss).
         """
+        if need_loss and self._learned is not None:
+            raise ValueError(
+                f"slip prediction {self._config.name!r} is a distilled predictor: it predicts "
+                "slip only, and the loss_prediction observable needs a branching preset"
+            )
         result = self.carried(inputs.index)
         if result is not None:
             return result
@@ -599,6 +644,18 @@ class PredictionSchedule:
         touching = np.asarray(inputs.data.sensordata)[columns.distance] < 0.0
         if config.skip_without_contact and not touching.any() and not need_loss:
             result = BranchOutlook(np.zeros((0, 0)), np.ones(len(touching)), 1.0)
+        elif self._learned is not None:
+            from grab_suite.observables.distilled import branch_features
+
+            features = branch_features(
+                inputs.data.sensordata,
+                inputs.ctrl,
+                inputs.mocap_pos,
+                inputs.mocap_quat,
+                inputs.history,
+                columns,
+            )
+            result = BranchOutlook(np.zeros((0, 0)), self._learned.predict(features), 1.0)
         else:
             self.branches += 1
             result = self._predictor.outlook(
