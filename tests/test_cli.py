@@ -178,3 +178,17 @@ def test_compose_builds_a_task_around_a_mesh_and_prints_its_baseline(tmp_path, c
     # Forgetting the scale is refused with the one that fixes it, before any work.
     assert cli.main(["compose", str(mesh), "--out", str(out)]) == 2
     assert "scale=0.001" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_distill_slip_writes_a_predictor_the_preset_format_reads(capsys, tmp_path):
+    from grab_suite.observables.distilled import load_distilled
+
+    out = tmp_path / "slip.npz"
+    args = ["distill-slip", "--out", str(out), "--every", "400", "--epochs", "2"]
+    assert cli.main([*args, "--workers", "1", "--fidelity-every", "0"]) == 0
+    printed = capsys.readouterr().out
+    assert "states with contact from 3 train episodes" in printed
+    predictor = load_distilled(out)
+    assert predictor.n_segments == 15 and predictor.horizon == 100
+    assert (tmp_path / "slip.loss.png").stat().st_size > 0

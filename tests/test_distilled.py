@@ -18,12 +18,23 @@ from grab_suite.observables.distilled import (
 )
 from grab_suite.observables.prediction import DISTILLED_FILE
 
-COLUMNS = types.SimpleNamespace(distance=np.array([0, 2]))
+# One segment: contact 0-9 (found, force, pos, normal), distance 10, segment pos 11,
+# linvel 14, angvel 17; the object's pos 20, linvel 23, angvel 26.
+COLUMNS = types.SimpleNamespace(
+    contact=np.array([0]),
+    distance=np.array([10]),
+    segment_pos=np.array([11]),
+    segment_linvel=np.array([14]),
+    segment_angvel=np.array([17]),
+    object_pos=20,
+    object_linvel=23,
+    object_angvel=26,
+)
 
 
 def _poses(horizon, displacement, angle):
-    """A wrist at 45 deg about z moving ``displacement`` (its own frame) and turning about x."""
-    q0 = np.array([np.cos(np.pi / 8), 0.0, 0.0, np.sin(np.pi / 8)])
+    """A wrist at 90 deg about z moving ``displacement`` (its own frame) and turning about x."""
+    q0 = np.array([np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)])
     rotation = np.empty(9)
     mujoco.mju_quat2Mat(rotation, q0)
     rotation = rotation.reshape(3, 3)
@@ -36,23 +47,46 @@ def _poses(horizon, displacement, angle):
     return pos[:, None, :], quat[:, None, :]
 
 
-def test_features_hold_the_wrist_motion_in_the_present_wrist_frame():
-    sensordata = np.array([0.5, 9.0, -0.25, 7.0])
-    history = np.array([[1.0, 0, 2.0, 0], [3.0, 0, 4.0, 0]])
+def test_features_are_relative_to_the_object_in_the_present_wrist_frame():
+    # The wrist is turned 90 deg about z: world +y is its +x, world -x its +y.
+    row = np.zeros(29)
+    row[0] = 1.0  # in contact
+    row[1:4] = [2.0, 0.5, -0.5]  # force, in the contact frame: kept as it is
+    row[4:7] = [1.0, 1.0, 1.0]  # the contact point, world
+    row[7:10] = [0.0, 1.0, 0.0]  # the normal, world +y
+    row[10] = -0.001
+    row[11:14] = [1.0, 1.0, 0.0]  # the segment
+    row[14:17] = [0.0, 0.3, 0.0]  # its velocity
+    row[17:20] = [0.0, 0.0, 2.0]
+    row[20:23] = [1.0, 0.0, 0.0]  # the object
+    row[23:26] = [0.0, 0.1, 0.0]
+    row[26:29] = [0.0, 0.0, 0.5]
+    history = np.zeros((2, 29))
+    history[:, 10] = [0.004, 0.002]
     pos, quat = _poses(100, np.array([0.02, 0.0, -0.01]), 0.3)
-    f = branch_features(sensordata, np.array([1.5, -2.0]), pos, quat, history, COLUMNS)
-    assert f.shape == (4 + 4 * 2 + 2 + 5 * 6,)
-    np.testing.assert_array_equal(f[:4], sensordata)
+    f = branch_features(row, np.array([1.5, -2.0]), pos, quat, history, COLUMNS)
+    assert f.shape == (20 + 6 + 4 + 2 + 5 * 6,)
+    segment = f[:20]
+    np.testing.assert_allclose(segment[0:4], [1.0, 2.0, 0.5, -0.5])
+    np.testing.assert_allclose(segment[4:7], [1.0, 0.0, 0.0], atol=1e-12)  # normal: wrist +x
+    np.testing.assert_allclose(segment[7:10], [0.0, 0.0, 1.0], atol=1e-12)  # point - segment
+    assert segment[10] == -0.001
+    np.testing.assert_allclose(segment[11:14], [1.0, 0.0, 0.0], atol=1e-12)  # segment - object
+    np.testing.assert_allclose(segment[14:17], [0.2, 0.0, 0.0], atol=1e-12)  # relative velocity
+    np.testing.assert_allclose(segment[17:20], [0.0, 0.0, 1.5], atol=1e-12)
+    np.testing.assert_allclose(f[20:26], [0.1, 0.0, 0.0, 0.0, 0.0, 0.5], atol=1e-12)
     # Lags 1, 2 read the past; 5 and 10 steps back are not there yet: the present.
-    np.testing.assert_array_equal(f[4:12], [3.0, 4.0, 1.0, 2.0, 0.5, -0.25, 0.5, -0.25])
-    np.testing.assert_array_equal(f[12:14], [1.5, -2.0])
-    ahead = f[14:].reshape(5, 2, 3)
+    np.testing.assert_array_equal(f[26:30], [0.002, 0.004, -0.001, -0.001])
+    np.testing.assert_array_equal(f[30:32], [1.5, -2.0])
+    ahead = f[32:].reshape(5, 2, 3)
     # The last point: the whole displacement and the whole turn, about the wrist's x.
     np.testing.assert_allclose(ahead[-1, 0], [0.02, 0.0, -0.01], atol=1e-12)
     np.testing.assert_allclose(ahead[-1, 1], [0.3, 0.0, 0.0], atol=1e-12)
     # Halfway (step 49 of 0..99): 49/99 of both.
     np.testing.assert_allclose(ahead[2, 0], 49 / 99 * np.array([0.02, 0.0, -0.01]), atol=1e-12)
     np.testing.assert_allclose(ahead[2, 1], [0.3 * 49 / 99, 0.0, 0.0], atol=1e-12)
+    row[0] = 0.0  # no contact: no contact point
+    assert not branch_features(row, np.zeros(2), pos, quat, None, COLUMNS)[7:10].any()
 
 
 def _predictor(n_features=3, n=2, hidden=4, seed=0):

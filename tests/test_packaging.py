@@ -26,6 +26,9 @@ text = resources.files("grab_suite.mjcf_assets").joinpath("default_skeleton.json
 from grab_suite.runs import pretrained_run
 pretrained = pretrained_run()
 assert (pretrained / "checkpoints" / "latest.pt").stat().st_size > 0
+from grab_suite.observables.distilled import load_distilled
+from grab_suite.observables.prediction import DISTILLED_FILE
+assert load_distilled(DISTILLED_FILE).n_segments == 15
 print(json.dumps({"grab_suite": grab_suite.__file__, "tasks": grab_suite.tasks.__file__,
                   "skeleton": json.loads(text)["name"], "pretrained": str(pretrained)}))
 """

@@ -187,6 +187,7 @@ def train_distilled(
     batch_size: int = 512,
     learning_rate: float = 1e-3,
     time_weight: float = 10.0,
+    weight_decay: float = 0.0,
     seed: int = 0,
     progress: bool = True,
 ) -> tuple[DistilledPredictor, list[float]]:
@@ -195,8 +196,9 @@ def train_distilled(
     The loss is the logistic loss of "slips within the horizon" plus
     ``time_weight`` times the squared error of the normalised time where the
     exact branch slips (a 0.01 error is one physics step of a 100-step
-    horizon; the weight keeps it from drowning in the logistic term). The same
-    data and seed give the same weights (one torch thread).
+    horizon; the weight keeps it from drowning in the logistic term);
+    ``weight_decay`` is AdamW's. The same data and seed give the same weights
+    (one torch thread).
     """
     if epochs < 1 or hidden < 1 or batch_size < 1:
         raise ValueError("epochs, hidden and batch_size must be positive")
@@ -219,7 +221,9 @@ def train_distilled(
             torch.nn.Tanh(),
             torch.nn.Linear(hidden, 2 * n),
         )
-        optimizer = torch.optim.Adam(net.parameters(), lr=learning_rate)
+        optimizer = torch.optim.AdamW(
+            net.parameters(), lr=learning_rate, weight_decay=weight_decay
+        )
         losses = []
         for _ in tqdm(range(epochs), desc="distill", unit="epoch", disable=not progress):
             order = torch.randperm(len(inputs), generator=generator)

@@ -5,8 +5,8 @@ horizon ahead at every control step. A real hand cannot branch its world, and
 the branch is the slip-aware step's main cost. ``DistilledPredictor`` maps
 what the branch starts from to what it predicts:
 
-- the present sensor row (``sensordata``: every contact force, distance and
-  frame sensor of the task);
+- the present contacts and motion of each segment relative to the object,
+  in the wrist frame (from the task's contact, distance and frame sensors);
 - the segments' contact distances a few physics steps back (the detectors
   read the live past too);
 - the joint forces held;
@@ -46,11 +46,13 @@ __all__ = [
 ]
 
 # Bumped when branch_features changes; a model of another version is refused.
-FEATURE_VERSION = 1
+FEATURE_VERSION = 2
 # Physics steps back of the past contact distances.
 _LAGS = (1, 2, 5, 10)
 # Fractions of the horizon at which the wrist's planned pose is read.
 _AHEAD = (0.1, 0.25, 0.5, 0.75, 1.0)
+# The contact sensors' layout (ContactSensors: data="found force pos normal").
+_FOUND, _FORCE, _POS, _NORMAL = slice(0, 1), slice(1, 4), slice(4, 7), slice(7, 10)
 
 
 def _rotation_vector(q0: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -74,33 +76,74 @@ def branch_features(
 ) -> np.ndarray:
     """The distilled predictor's input for one state (float64, 1-D).
 
+    Every vector is expressed in the present wrist frame and relative to the
+    object, so that the features do not depend on where in the world the
+    grasp is: per segment the contact's found flag, force (contact frame),
+    normal, point relative to the segment, distance, and the segment's
+    position, linear and angular velocity relative to the object's; the
+    object's velocity; the segments' distances ``_LAGS`` physics steps back;
+    the joint forces; the wrist's planned displacement and rotation at
+    ``_AHEAD`` fractions of the horizon.
+
     Args:
       sensordata: (nsensordata,) the present sensor row.
       ctrl: (nu,) the joint forces the branch would hold.
       mocap_pos, mocap_quat: (H, 1, 3) and (H, 1, 4) the wrist poses ahead
-        (``BranchInputs``).
+        (``BranchInputs``); row 0 is the present pose.
       history: (L, nsensordata) the live past's rows, oldest first, or None.
-      columns: Where the segments' distances are.
+      columns: Where the segments' and the object's sensors are.
     """
-    sensordata = np.asarray(sensordata, dtype=np.float64)
-    distance = sensordata[columns.distance]
+    row = np.asarray(sensordata, dtype=np.float64)
+    pos, quat = np.asarray(mocap_pos)[:, 0], np.asarray(mocap_quat)[:, 0]
+    rotation = np.empty(9)
+    mujoco.mju_quat2Mat(rotation, quat[0])
+    to_wrist = rotation.reshape(3, 3)  # rows @ to_wrist: world vectors in the wrist frame
+
+    def vectors(addresses: np.ndarray | int) -> np.ndarray:
+        return row[np.asarray(addresses)[..., None] + np.arange(3)]
+
+    contact = row[np.asarray(columns.contact)[:, None] + np.arange(10)]
+    segment_pos = vectors(columns.segment_pos)
+    object_pos = vectors(columns.object_pos)
+    object_linvel = vectors(columns.object_linvel)
+    object_angvel = vectors(columns.object_angvel)
+    found = contact[:, _FOUND]
+    per_segment = np.concatenate(
+        [
+            found,
+            contact[:, _FORCE],
+            contact[:, _NORMAL] @ to_wrist,
+            np.where(found > 0, (contact[:, _POS] - segment_pos) @ to_wrist, 0.0),
+            row[columns.distance][:, None],
+            (segment_pos - object_pos) @ to_wrist,
+            (vectors(columns.segment_linvel) - object_linvel) @ to_wrist,
+            (vectors(columns.segment_angvel) - object_angvel) @ to_wrist,
+        ],
+        axis=1,
+    )
+    distance = row[columns.distance]
     past = []
     for lag in _LAGS:
         if history is not None and len(history) >= lag:
             past.append(np.asarray(history[-lag], dtype=np.float64)[columns.distance])
         else:  # not that much past yet (an episode's start): the present
             past.append(distance)
-    pos, quat = np.asarray(mocap_pos)[:, 0], np.asarray(mocap_quat)[:, 0]
     horizon = len(pos)
-    rotation = np.empty(9)
-    mujoco.mju_quat2Mat(rotation, quat[0])
-    rotation = rotation.reshape(3, 3)
     ahead = []
     for fraction in _AHEAD:
         k = min(horizon - 1, max(0, round(fraction * horizon) - 1))
-        ahead.append(rotation.T @ (pos[k] - pos[0]))
+        ahead.append((pos[k] - pos[0]) @ to_wrist)
         ahead.append(_rotation_vector(quat[0], quat[k]))
-    return np.concatenate([sensordata, *past, np.asarray(ctrl, dtype=np.float64), *ahead])
+    return np.concatenate(
+        [
+            per_segment.ravel(),
+            object_linvel @ to_wrist,
+            object_angvel @ to_wrist,
+            *past,
+            np.asarray(ctrl, dtype=np.float64),
+            *ahead,
+        ]
+    )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -160,7 +160,9 @@ PREDICTION_PRESETS: Mapping[str, PredictionConfig] = {
     "fast": PredictionConfig("fast", every=4, timestep_factor=2, skip_without_contact=True),
     # No branch: the network distilled from "exact" on train episodes
     # (grab-suite distill-slip), for the registered tasks' full preset and
-    # thesis detector; a prediction at every control step.
+    # thesis detector; a prediction at every control step. It agrees with
+    # "exact" on 90-91% of test segment-steps with a 12 ms time error, less
+    # than predicting no slip at all (docs/tasks.md): a baseline to improve.
     "distilled": PredictionConfig(
         "distilled", learned=os.fspath(DISTILLED_FILE), skip_without_contact=True
     ),
