@@ -14,6 +14,7 @@ from grab_suite.observables.distilled import (
     FEATURE_VERSION,
     DistilledPredictor,
     branch_features,
+    features_of,
     load_distilled,
 )
 from grab_suite.observables.prediction import DISTILLED_FILE
@@ -215,16 +216,7 @@ def test_the_distilled_preset_predicts_with_the_shipped_network():
         expected = np.ones(15)
         if (np.asarray(inputs.data.sensordata)[columns.distance] < 0).any():
             touching += 1
-            expected = predictor.predict(
-                branch_features(
-                    inputs.data.sensordata,
-                    inputs.ctrl,
-                    inputs.mocap_pos,
-                    inputs.mocap_quat,
-                    inputs.history,
-                    columns,
-                )
-            )
+            expected = predictor.predict(features_of(inputs, columns))
         np.testing.assert_array_equal(timestep.observation[key], expected)
         if timestep.last():
             break

@@ -24,9 +24,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from grab_suite.analysis.prediction_fidelity import CONTROLLERS, _controller
+from grab_suite.analysis.prediction_fidelity import CONTROLLERS, _controller, exact_environment
 from grab_suite.data import Episode
-from grab_suite.observables.distilled import DistilledPredictor, branch_features
+from grab_suite.observables.distilled import DistilledPredictor, features_of
 from grab_suite.transfer import usable_episodes
 
 __all__ = ["DistillationData", "collect_samples", "train_distilled"]
@@ -58,20 +58,8 @@ def _sample_object(
     task: str,
     task_kwargs: Mapping[str, Any],
 ) -> tuple[list[np.ndarray], list[np.ndarray], list[str], tuple[int, int, int, str]]:
-    from grab_suite import suite
-
     torch.set_num_threads(1)
-    env = suite.load(
-        episodes[0].object_name,
-        task,
-        task_kwargs={
-            **task_kwargs,
-            "episodes": episodes,
-            "random": 0,
-            "action_mode": "residual",
-            "slip_prediction": "exact",
-        },
-    )
+    env = exact_environment(episodes, task, task_kwargs)
     features, times, ids = [], [], []
     try:
         columns = None
@@ -86,16 +74,7 @@ def _sample_object(
                     physics = env.physics
                     if (np.asarray(physics.data.sensordata)[columns.distance] < 0.0).any():
                         inputs = env.task.branch_inputs(physics)
-                        features.append(
-                            branch_features(
-                                inputs.data.sensordata,
-                                inputs.ctrl,
-                                inputs.mocap_pos,
-                                inputs.mocap_quat,
-                                inputs.history,
-                                columns,
-                            ).astype(np.float32)
-                        )
+                        features.append(features_of(inputs, columns).astype(np.float32))
                         # The observation's prediction, cached for this state.
                         times.append(env.task.slip_outlook(physics).time_to_slip.astype(np.float32))
                         ids.append(episode.id)
@@ -221,9 +200,7 @@ def train_distilled(
             torch.nn.Tanh(),
             torch.nn.Linear(hidden, 2 * n),
         )
-        optimizer = torch.optim.AdamW(
-            net.parameters(), lr=learning_rate, weight_decay=weight_decay
-        )
+        optimizer = torch.optim.AdamW(net.parameters(), lr=learning_rate, weight_decay=weight_decay)
         losses = []
         for _ in tqdm(range(epochs), desc="distill", unit="epoch", disable=not progress):
             order = torch.randperm(len(inputs), generator=generator)

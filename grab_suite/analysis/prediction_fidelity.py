@@ -46,6 +46,7 @@ __all__ = [
     "DEFAULT_OPTIONS",
     "FidelityRow",
     "OptionTrace",
+    "exact_environment",
     "fidelity_table",
     "measure_fidelity",
     "trace_options",
@@ -204,6 +205,28 @@ def trace_options(
     )
 
 
+def exact_environment(
+    episodes: Sequence[Episode], task: str, task_kwargs: Mapping[str, Any]
+) -> Any:
+    """An environment of one object's ``episodes`` in residual mode, predicting with ``exact``.
+
+    What the controllers of ``CONTROLLERS`` drive while other predictions are traced.
+    """
+    from grab_suite import suite
+
+    return suite.load(
+        episodes[0].object_name,
+        task,
+        task_kwargs={
+            **task_kwargs,
+            "episodes": list(episodes),
+            "random": 0,
+            "action_mode": "residual",
+            "slip_prediction": "exact",
+        },
+    )
+
+
 def _trace_object(
     episodes: list[Episode],
     options: Mapping[str, PredictionConfig],
@@ -211,19 +234,7 @@ def _trace_object(
     task: str,
     task_kwargs: Mapping[str, Any],
 ) -> list[OptionTrace]:
-    from grab_suite import suite
-
-    env = suite.load(
-        episodes[0].object_name,
-        task,
-        task_kwargs={
-            **task_kwargs,
-            "episodes": episodes,
-            "random": 0,
-            "action_mode": "residual",
-            "slip_prediction": "exact",
-        },
-    )
+    env = exact_environment(episodes, task, task_kwargs)
     try:
         return [
             trace_options(env, episode.id, options, controller)

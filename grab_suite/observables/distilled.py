@@ -31,6 +31,7 @@ import functools
 import os
 import zipfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -38,10 +39,14 @@ import numpy as np
 from grab_suite import fileio
 from grab_suite.observables.contacts import SignalColumns
 
+if TYPE_CHECKING:
+    from grab_suite.observables.prediction import BranchInputs
+
 __all__ = [
     "FEATURE_VERSION",
     "DistilledPredictor",
     "branch_features",
+    "features_of",
     "load_distilled",
 ]
 
@@ -143,6 +148,18 @@ def branch_features(
             np.asarray(ctrl, dtype=np.float64),
             *ahead,
         ]
+    )
+
+
+def features_of(inputs: BranchInputs, columns: SignalColumns) -> np.ndarray:
+    """``branch_features`` of a live state's branch inputs (``GraspStability.branch_inputs``)."""
+    return branch_features(
+        inputs.data.sensordata,
+        inputs.ctrl,
+        inputs.mocap_pos,
+        inputs.mocap_quat,
+        inputs.history,
+        columns,
     )
 
 

@@ -647,17 +647,10 @@ class PredictionSchedule:
         if config.skip_without_contact and not touching.any() and not need_loss:
             result = BranchOutlook(np.zeros((0, 0)), np.ones(len(touching)), 1.0)
         elif self._learned is not None:
-            from grab_suite.observables.distilled import branch_features
+            from grab_suite.observables.distilled import features_of
 
-            features = branch_features(
-                inputs.data.sensordata,
-                inputs.ctrl,
-                inputs.mocap_pos,
-                inputs.mocap_quat,
-                inputs.history,
-                columns,
-            )
-            result = BranchOutlook(np.zeros((0, 0)), self._learned.predict(features), 1.0)
+            times = self._learned.predict(features_of(inputs, columns))
+            result = BranchOutlook(np.zeros((0, 0)), times, 1.0)
         else:
             self.branches += 1
             result = self._predictor.outlook(
