@@ -12,11 +12,12 @@ in the same order as ``Physics.step`` with ``legacy_step``, so trajectories
 are bit-identical to ``composer.Environment`` (``tests/test_environment.py``).
 
 A reset that brings another hand or object needs another compiled model.
-PyMJCF's XML generation and MuJoCo's compiler cost about 60 ms together,
-while an episode on the suite's data is a few hundred control steps, so
-``GraspEnvironment`` keeps the compiled ``Physics`` of the last
+PyMJCF's XML generation and MuJoCo's compiler cost about 50 ms together on
+the suite's models, while a fresh policy's episodes last some 30 control
+steps of about 5 ms (docs/results.md), so ``GraspEnvironment`` keeps the
+generated XML of every model and the compiled ``Physics`` of the last
 ``model_cache_size`` models (keyed by the task's ``model_key``) and reuses
-one when its model comes back. ``Physics.reset`` (``mj_resetData``) starts each
+them when a model comes back. ``Physics.reset`` (``mj_resetData``) starts each
 episode from the model's defaults, so a reused model gives the same episode
 bit for bit as a fresh compile (``tests/test_environment.py``).
 
