@@ -653,6 +653,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         num_batches=args.batches,
         workers=args.workers,
         ray_address=args.ray_address,
+        branch_threads=args.branch_threads,
         resume=args.resume is not None,
         seed=seed,
         **overrides,
@@ -931,6 +932,13 @@ def _parser() -> argparse.ArgumentParser:
         help="total batches (default: the config's, or a resumed run's own)",
     )
     p.add_argument("--workers", type=_positive, default=1, help="Ray rollout workers (1: local)")
+    p.add_argument(
+        "--branch-threads",
+        type=_positive,
+        default=None,
+        help="make each collector's slip branches of a step as one rollout call on this many "
+        "threads (the same batches, bit for bit)",
+    )
     p.add_argument(
         "--ray-address",
         default=None,

@@ -30,12 +30,12 @@ import dm_env
 
 from grab_suite import fileio
 from grab_suite.agents.ppo import (
-    LocalCollector,
     PPOActor,
     PPOConfig,
     derive_seed,
     get_config,
     load_policy,
+    make_collector,
 )
 from grab_suite.agents.ppo.training import check_run_dir, read_config
 from grab_suite.agents.ppo.training import train as ppo_train
@@ -193,6 +193,7 @@ def train_run(
     num_batches: int | None = None,
     workers: int = 1,
     ray_address: str | None = None,
+    branch_threads: int | None = None,
     resume: bool = False,
     progress: bool = True,
     seed: int | None = None,
@@ -210,6 +211,9 @@ def train_run(
         config's). A ``num_batches`` config override counts as this.
       workers: Ray workers collecting rollouts (1: in this process).
       ray_address: Join this Ray cluster instead of starting a local one.
+      branch_threads: Make each collector's slip branches of a time step as one
+        rollout call on this many threads (the batches are the same bit for bit;
+        None: each environment branches on its own).
       resume: Continue the run in ``out`` exactly where its last checkpoint left it,
         with its own config; ``spec``, ``seed`` and ``config_overrides`` must agree
         with what it was trained with.
@@ -236,12 +240,7 @@ def train_run(
     config = check_run_dir(out, config, num_batches=num_batches, resume=resume)
     fileio.write_json(out / _RUN_FILE, dataclasses.asdict(spec))
     factory = functools.partial(make_env, spec)
-    if workers <= 1 and ray_address is None:
-        collector = LocalCollector(factory, config)
-    else:
-        from grab_suite.agents.ppo.distributed import RayCollector
-
-        collector = RayCollector(factory, config, num_workers=workers, ray_address=ray_address)
+    collector = make_collector(factory, config, workers, ray_address, branch_threads=branch_threads)
     try:
         return ppo_train(
             None,

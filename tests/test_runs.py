@@ -78,6 +78,19 @@ def test_train_resume_and_evaluate_from_the_command_line(tmp_path, capsys):
     assert code == 0 and video.stat().st_size > 0
 
 
+@pytest.mark.slow
+def test_training_with_batched_branches_is_the_same_run(tmp_path):
+    args = ["--config", "quick", "--task", "stabilize_exponential", "--set", "num_envs=2"]
+    args += ["--set", "batch_size=64", "--batches", "1"]
+    assert cli.main(["train", *args, "--out", str(tmp_path / "plain")]) == 0
+    batched = ["--out", str(tmp_path / "batched"), "--branch-threads", "2"]
+    assert cli.main(["train", *args, *batched]) == 0
+    plain = torch.load(tmp_path / "plain/checkpoints/latest.pt", weights_only=True)
+    other = torch.load(tmp_path / "batched/checkpoints/latest.pt", weights_only=True)
+    for key, value in plain["learner"]["networks"].items():
+        assert torch.equal(value, other["learner"]["networks"][key]), key
+
+
 def test_evaluate_needs_a_run(tmp_path):
     assert cli.main(["evaluate"]) == 2
     assert cli.main(["evaluate", "--run", str(tmp_path)]) == 2  # not a run: no run.json
