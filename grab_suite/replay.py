@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
@@ -42,6 +42,7 @@ __all__ = [
     "ReplayJob",
     "ReplayOutcome",
     "ReplaySetup",
+    "episode_timesteps",
     "replay_episodes",
 ]
 
@@ -69,6 +70,23 @@ class BaselineActor(acme.core.Actor):
 
     def update(self, wait: bool = False) -> None:
         pass
+
+
+def episode_timesteps(env: Any, actor: acme.core.Actor, episode_id: str) -> Iterator[Any]:
+    """Runs one episode of ``env``'s task with ``actor``; yields every timestep.
+
+    The first is the reset's; each is yielded before the actor acts on it, so
+    ``env.physics`` then holds its state.
+    """
+    env.task.select_episode(episode_id)
+    timestep = env.reset()
+    actor.observe_first(timestep)
+    yield timestep
+    while not timestep.last():
+        action = actor.select_action(timestep.observation)
+        timestep = env.step(action)
+        actor.observe(action, next_timestep=timestep)
+        yield timestep
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,16 +245,11 @@ def _replay_chunk(chunk: _Chunk) -> tuple[int, ReplayOutcome]:
         env = setup.wrap(env)
     actor = setup.make_actor(acme.make_environment_spec(env))
     for episode in episodes:
-        env.task.select_episode(episode.id)
-        timestep = env.reset()
-        actor.observe_first(timestep)
         total, steps = 0.0, 0
-        while not timestep.last():
-            action = actor.select_action(timestep.observation)
-            timestep = env.step(action)
-            actor.observe(action, next_timestep=timestep)
-            total += float(timestep.reward)
-            steps += 1
+        for timestep in episode_timesteps(env, actor, episode.id):
+            if not timestep.first():
+                total += float(timestep.reward)
+                steps += 1
         m = env.task.episode_metrics
         outcome.results.append(
             EpisodeResult(

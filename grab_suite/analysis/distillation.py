@@ -27,6 +27,7 @@ from tqdm import tqdm
 from grab_suite.analysis.prediction_fidelity import CONTROLLERS, _controller, exact_environment
 from grab_suite.data import Episode
 from grab_suite.observables.distilled import DistilledPredictor, features_of
+from grab_suite.replay import episode_timesteps
 from grab_suite.transfer import usable_episodes
 
 __all__ = ["DistillationData", "collect_samples", "train_distilled"]
@@ -62,27 +63,18 @@ def _sample_object(
     env = exact_environment(episodes, task, task_kwargs)
     features, times, ids = [], [], []
     try:
-        columns = None
         for controller in controllers:
             actor = _controller(controller, env)
             for episode in episodes:
-                env.task.select_episode(episode.id)
-                timestep = env.reset()
-                columns = env.task.slip_predictor.columns
-                actor.observe_first(timestep)
-                while True:
+                for _ in episode_timesteps(env, actor, episode.id):
                     physics = env.physics
+                    columns = env.task.slip_predictor.columns
                     if (np.asarray(physics.data.sensordata)[columns.distance] < 0.0).any():
                         inputs = env.task.branch_inputs(physics)
                         features.append(features_of(inputs, columns).astype(np.float32))
                         # The observation's prediction, cached for this state.
                         times.append(env.task.slip_outlook(physics).time_to_slip.astype(np.float32))
                         ids.append(episode.id)
-                    if timestep.last():
-                        break
-                    action = actor.select_action(timestep.observation)
-                    timestep = env.step(action)
-                    actor.observe(action, next_timestep=timestep)
         model = env.physics.model
         config = env.task.config
         shape = (model.nsensordata, model.nu, config.slip_horizon, config.slip_detector.name)

@@ -23,6 +23,7 @@ branch's, measured on the same states in the same process.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 import time
 from collections.abc import Mapping, Sequence
@@ -39,6 +40,7 @@ from grab_suite.observables.prediction import (
     SlipPredictor,
     resolve_prediction,
 )
+from grab_suite.replay import episode_timesteps
 from grab_suite.transfer import usable_episodes
 
 __all__ = [
@@ -146,8 +148,8 @@ def trace_options(
         )
     substeps = round(task.control_timestep / task.physics_timestep)
     actor = _controller(controller, env)
-    task.select_episode(episode_id)
-    timestep = env.reset()
+    timesteps = episode_timesteps(env, actor, episode_id)
+    first = next(timesteps)  # after the reset: the episode's model is compiled
     model = env.physics.model.ptr
     columns = task.slip_predictor.columns
     schedules = {
@@ -165,22 +167,14 @@ def trace_options(
         for name, config in options.items()
     }
     need_loss = task.config.observations.loss_prediction.enabled
-    actor.observe_first(timestep)
     exact, traced = [], {name: [] for name in options}
     exact_s, option_s = 0.0, dict.fromkeys(options, 0.0)
-    while True:
+    for _ in itertools.chain([first], timesteps):
         # The observation's exact prediction was made as the step ended; a
         # fresh one of the same state is timed beside the settings'.
         inputs = task.branch_inputs(env.physics)
         t0 = time.perf_counter()
-        reference = task.slip_predictor.outlook(
-            inputs.data,
-            inputs.ctrl,
-            inputs.mocap_pos,
-            inputs.mocap_quat,
-            inputs.history,
-            lost=inputs.lost,
-        )
+        reference = task.slip_predictor.outlook_of(inputs)
         exact_s += time.perf_counter() - t0
         exact.append(reference.time_to_slip)
         for name, schedule in schedules.items():
@@ -188,11 +182,6 @@ def trace_options(
             outlook = schedule.outlook(inputs, need_loss=need_loss)
             option_s[name] += time.perf_counter() - t0
             traced[name].append(outlook.time_to_slip)
-        if timestep.last():
-            break
-        action = actor.select_action(timestep.observation)
-        timestep = env.step(action)
-        actor.observe(action, next_timestep=timestep)
     return OptionTrace(
         episode_id=episode_id,
         controller=controller,

@@ -468,6 +468,27 @@ class SlipPredictor:
             return history if self._factor == 1 else None
         return history[len(history) - self._factor :: -self._factor][::-1]
 
+    def outlook_of(
+        self,
+        inputs: BranchInputs,
+        *,
+        early_stop: bool = False,
+        chunk_steps: int = 20,
+        need_loss: bool = True,
+    ) -> BranchOutlook:
+        """``outlook`` of the state a task's ``BranchInputs`` describe (its loss test included)."""
+        return self.outlook(
+            inputs.data,
+            inputs.ctrl,
+            inputs.mocap_pos,
+            inputs.mocap_quat,
+            inputs.history,
+            lost=inputs.lost,
+            early_stop=early_stop,
+            chunk_steps=chunk_steps,
+            need_loss=need_loss,
+        )
+
     def outlook(
         self,
         data: mujoco.MjData,
@@ -653,13 +674,8 @@ class PredictionSchedule:
             result = BranchOutlook(np.zeros((0, 0)), times, 1.0)
         else:
             self.branches += 1
-            result = self._predictor.outlook(
-                inputs.data,
-                inputs.ctrl,
-                inputs.mocap_pos,
-                inputs.mocap_quat,
-                inputs.history,
-                lost=inputs.lost,
+            result = self._predictor.outlook_of(
+                inputs,
                 early_stop=config.early_stop,
                 chunk_steps=config.chunk_steps,
                 need_loss=need_loss,
