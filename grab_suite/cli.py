@@ -682,6 +682,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from grab_suite.data.episode import SPLITS
     from grab_suite.observables.prediction import PREDICTION_PRESETS
 
     parser = argparse.ArgumentParser(prog="grab-suite", description=__doc__)
@@ -761,7 +762,7 @@ def _parser() -> argparse.ArgumentParser:
         "(thesis Sec. 4.2): JSON, report, figures",
     )
     p.add_argument("--episodes", default=None, help="episode folder (default: embedded set)")
-    p.add_argument("--split", default="all", choices=("all", "train", "test"))
+    p.add_argument("--split", default="all", choices=SPLITS)
     p.add_argument(
         "--overgrip",
         type=float,
@@ -788,7 +789,7 @@ def _parser() -> argparse.ArgumentParser:
         "(baseline replays): scores, loss warnings, report, figures",
     )
     p.add_argument("--episodes", default=None, help="episode folder (default: embedded set)")
-    p.add_argument("--split", default="test", choices=("all", "train", "test"))
+    p.add_argument("--split", default="test", choices=SPLITS)
     p.add_argument("--out", default="reports/slip_validation", help="output folder")
     p.add_argument("--json", default=None, help="also write the summary JSON here")
     p.add_argument(
@@ -849,7 +850,7 @@ def _parser() -> argparse.ArgumentParser:
         help="train a network on the exact slip branch's outputs (the distilled preset)",
     )
     p.add_argument("--out", required=True, help="the predictor's .npz")
-    p.add_argument("--split", default="train", help="episodes it learns from")
+    p.add_argument("--split", default="train", choices=SPLITS, help="episodes it learns from")
     p.add_argument("--every", type=_positive, default=4, help="one episode in this many")
     p.add_argument("--epochs", type=_positive, default=40)
     p.add_argument("--hidden", type=_positive, default=128, help="units per hidden layer")
@@ -893,7 +894,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--domain", required=True, help="e.g. sphere_medium (see `tasks`)")
     p.add_argument("--task", required=True, help="e.g. stabilize_constant")
     p.add_argument("--episode", default=None, help="episode id (default: one at random)")
-    p.add_argument("--split", default="all", choices=("all", "train", "test"))
+    p.add_argument("--split", default="all", choices=SPLITS)
     p.add_argument("--seed", type=int, default=0, help="draws the episode without --episode")
     p.add_argument(
         "--policy",
@@ -977,7 +978,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--run", default=None, help="run directory")
     p.add_argument("--pretrained", action="store_true", help="the policy shipped in the package")
-    p.add_argument("--split", default="test", choices=("test", "train", "all"))
+    p.add_argument("--split", default="test", choices=SPLITS)
     p.add_argument("--no-train", action="store_true", help="skip the train-split histograms")
     p.add_argument("--no-reflex", action="store_true", help="skip the slip reflex")
     p.add_argument("--out", default="reports/evaluation")

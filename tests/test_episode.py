@@ -11,6 +11,7 @@ import pytest
 
 from grab_suite.data import episode as ep_mod
 from grab_suite.data.episode import (
+    SPLITS,
     Episode,
     EpisodeFormatError,
     assign_splits,
@@ -363,10 +364,43 @@ def test_split_is_stratified_and_deterministic():
     ]
     pairs = [(f"{obj}_{i}", obj) for i, obj in pairs]
     splits = assign_splits(pairs)
-    for obj, n in (("cube_small", 50), ("sphere_large", 10)):
+    for obj, n, n_validation in (("cube_small", 50, 4), ("sphere_large", 10, 1)):
         test = [i for i, o in pairs if o == obj and splits[i] == "test"]
+        validation = [i for i, o in pairs if o == obj and splits[i] == "validation"]
         assert len(test) == round(0.2 * n)
+        assert len(validation) == n_validation  # 10% of the 80% train split, rounded
+    assert set(splits.values()) == {"train", "validation", "test"}
     assert assign_splits(reversed(pairs)) == splits
+    # Carving the validation split moved nothing into or out of test: the test
+    # split is still the first 20% by digest, the thesis's held-out set.
+    for obj in ("cube_small", "sphere_large"):
+        ids = sorted((i for i, o in pairs if o == obj), key=_digest)
+        n_test = round(0.2 * len(ids))
+        assert [splits[i] for i in ids[:n_test]] == ["test"] * n_test
+
+
+def _digest(episode_id):
+    import hashlib
+
+    return hashlib.sha256(episode_id.encode()).hexdigest()
+
+
+def test_validation_split_is_carved_from_train(tmp_path):
+    episodes = [make_episode(i, "cube_small") for i in range(30)]
+    manifest = _small_dir(tmp_path, 30)
+    expected = assign_splits((e.id, e.object_name) for e in episodes)
+    loaded = {split: {e.id for e in load_episodes(tmp_path, split)} for split in SPLITS}
+    assert loaded["validation"] == {i for i, s in expected.items() if s == "validation"}
+    assert len(loaded["validation"]) == 2 and len(loaded["test"]) == 6
+    assert len(loaded["train"]) == 22
+    # The three are disjoint and cover the directory.
+    assert loaded["train"] | loaded["validation"] | loaded["test"] == loaded["all"]
+    assert not loaded["train"] & loaded["validation"]
+    assert not (loaded["train"] | loaded["validation"]) & loaded["test"]
+    # The manifest records the thesis's 80/20 partition: validation episodes are "train".
+    recorded = {e["id"]: e["split"] for e in manifest["episodes"]}
+    assert {recorded[i] for i in loaded["validation"]} == {"train"}
+    assert {recorded[i] for i in loaded["test"]} == {"test"}
 
 
 def test_directory_round_trip_and_filters(tmp_path, monkeypatch):

@@ -4,12 +4,16 @@
 
     from grab_suite.data import load_episodes
     train = load_episodes(split='train', objects=['cube_medium'])
+
+Splits (``SPLITS``): ``test`` is the thesis's held-out 20%, ``validation`` 10% of
+the rest (for every choice of model and checkpoint), ``train`` the remainder.
 """
 
 from grab_suite.data.episode import (
     EPISODES_ENV_VAR,
     INTENTS,
     OBJECT_NAMES,
+    SPLITS,
     Episode,
     EpisodeFormatError,
     embedded_episodes_dir,
@@ -29,6 +33,7 @@ __all__ = [
     "EPISODES_ENV_VAR",
     "INTENTS",
     "OBJECT_NAMES",
+    "SPLITS",
     "Episode",
     "EpisodeFormatError",
     "WristTrajectory",

@@ -45,11 +45,13 @@ __all__ = [
     "EPISODES_ENV_VAR",
     "FORMAT_VERSION",
     "INTENTS",
+    "MANIFEST_SPLITS",
     "OBJECT_NAMES",
     "READABLE_VERSIONS",
     "SOURCES",
     "SPLITS",
     "TEST_FRACTION",
+    "VALIDATION_FRACTION",
     "Episode",
     "EpisodeFormatError",
     "assign_splits",
@@ -59,6 +61,7 @@ __all__ = [
     "is_object_name",
     "load_episode",
     "load_episodes",
+    "manifest_split",
     "object_props",
     "read_manifest",
     "read_objects",
@@ -79,12 +82,19 @@ INTENTS: tuple[str, ...] = ("lift", "pass", "offhand", "use")
 # "stand_in": grasps made in code around a user's own prop (no recorded
 # data); their object may be any prop, not only a GRAB object.
 SOURCES: tuple[str, ...] = ("grab", "synthetic", "stand_in")
-SPLITS: tuple[str, ...] = ("all", "train", "test")
+SPLITS: tuple[str, ...] = ("all", "train", "validation", "test")
 OBJECT_NAMES: tuple[str, ...] = tuple(
     f"{shape}_{size}" for shape in PROP_SIZES for size in PROP_SIZES[shape]
 )
 # Thesis Sec. 3.11: an 80% / 20% train / test split.
 TEST_FRACTION = 0.2
+# The validation split, for every choice of model, checkpoint and parameter, is
+# carved from the thesis's train split: 10% of it per object (8% of all), so
+# that the test split stays what the thesis holds out and is looked at once.
+VALIDATION_FRACTION = 0.1
+# What a manifest's "split" records: the thesis's two-way partition. The
+# validation episodes are listed as "train" and picked out by their ids.
+MANIFEST_SPLITS: tuple[str, ...] = ("train", "test")
 
 
 class EpisodeFormatError(ValueError):
@@ -614,17 +624,20 @@ def load_episode(path: str | os.PathLike[str]) -> Episode:
 
 
 def assign_splits(episodes: Iterable[tuple[str, str]]) -> dict[str, str]:
-    """Train/test split, stratified by object and deterministic from the ids.
+    """Train/validation/test split, stratified by object and deterministic from the ids.
 
-    Within each object the episode ids are ordered by their SHA-256 digest and
+    Within each object the episode ids are ordered by their SHA-256 digest:
     the first ``round(TEST_FRACTION * n)`` are the test split (thesis Sec.
-    3.11: 80/20). The split depends only on the ids, never on order or seed.
+    3.11: 80/20), the next ``round(VALIDATION_FRACTION * n_train)`` of the
+    ``n_train`` others the validation split, the rest the train split. The
+    split depends only on the ids, never on order or seed; the test split is
+    the thesis's 20% whether or not a validation split is carved.
 
     Args:
       episodes: (episode id, object name) pairs.
 
     Returns:
-      episode id -> "train" or "test".
+      episode id -> "train", "validation" or "test".
     """
     by_object: dict[str, list[str]] = {}
     for episode_id, object_name in episodes:
@@ -633,9 +646,20 @@ def assign_splits(episodes: Iterable[tuple[str, str]]) -> dict[str, str]:
     for ids in by_object.values():
         ranked = sorted(ids, key=lambda i: hashlib.sha256(i.encode()).hexdigest())
         n_test = round(TEST_FRACTION * len(ranked))
+        n_validation = round(VALIDATION_FRACTION * (len(ranked) - n_test))
         for rank, episode_id in enumerate(ranked):
-            splits[episode_id] = "test" if rank < n_test else "train"
+            if rank < n_test:
+                splits[episode_id] = "test"
+            elif rank < n_test + n_validation:
+                splits[episode_id] = "validation"
+            else:
+                splits[episode_id] = "train"
     return splits
+
+
+def manifest_split(split: str) -> str:
+    """The manifest's record of a split (``MANIFEST_SPLITS``): validation is listed as train."""
+    return "train" if split == "validation" else split
 
 
 # Metadata copied into the manifest, when an episode has it (Table 4.1 inputs).
@@ -707,7 +731,7 @@ def write_episode_dir(
     for ep in episodes:
         file = os.path.join("episodes", f"{ep.id}.npz")
         save_episode(os.path.join(directory, file), ep)
-        entries.append(_manifest_entry(ep, file, splits[ep.id]))
+        entries.append(_manifest_entry(ep, file, manifest_split(splits[ep.id])))
     sources = sorted({ep.source for ep in episodes})
     manifest = {
         "format_version": FORMAT_VERSION,
@@ -841,8 +865,10 @@ def _check_entries(path: str, directory: str, entries: Any) -> None:
                 raise _fail(where, key, "is missing")
             if not isinstance(entry[key], str) or not entry[key]:
                 raise _fail(where, key, f"must be a non-empty string, got {entry[key]!r}")
-        if entry["split"] not in ("train", "test"):
-            raise _fail(where, "split", f"is {entry['split']!r}; valid: train, test")
+        if entry["split"] not in MANIFEST_SPLITS:
+            raise _fail(
+                where, "split", f"is {entry['split']!r}; valid: {', '.join(MANIFEST_SPLITS)}"
+            )
         j = first_of_id.setdefault(entry["id"], i)
         if j != i:
             raise EpisodeFormatError(
@@ -913,9 +939,10 @@ def load_episodes(
     Args:
       source: A directory with a ``manifest.json``; if None, the directory in
         ``$GRAB_SUITE_EPISODES`` or else the embedded synthetic set.
-      split: ``"all"``, ``"train"`` or ``"test"``. The split is computed from
-        the ids over the whole directory (:func:`assign_splits`) before
-        filtering, so filters never move an episode between splits.
+      split: ``"all"``, ``"train"``, ``"validation"`` or ``"test"``. The split
+        is computed from the ids over the whole directory (:func:`assign_splits`)
+        before filtering, so filters never move an episode between splits.
+        ``"train"`` excludes the validation split.
       objects: Keep only these object names.
       intents: Keep only these intents.
 
@@ -946,6 +973,9 @@ def load_episodes(
             raise ValueError(f"unknown object {name!r}; valid: {', '.join(known)}")
     path = os.path.join(directory, MANIFEST)
     entries = manifest["episodes"]
+    # The manifest records the 80/20 partition; the ids say which of its train
+    # episodes are the validation split (checked against the records below).
+    splits = assign_splits((entry["id"], entry["object_name"]) for entry in entries)
     # The files, not the manifest, say what each episode is. Entries the
     # manifest puts in the selection are loaded, the others only have their
     # identity read; either way the manifest's claims must agree with the file.
@@ -954,7 +984,7 @@ def load_episodes(
         where = _entry_where(path, i, entry)
         file = os.path.join(directory, entry["file"])
         wanted = (
-            (split == "all" or entry["split"] == split)
+            (split == "all" or splits[entry["id"]] == split)
             and (objects is None or entry["object_name"] in objects)
             and (intents is None or entry["intent"] in intents)
         )
@@ -976,14 +1006,14 @@ def load_episodes(
                     "rewrite the manifest with write_episode_dir",
                 )
     # With every entry's id and object confirmed, the split follows from them.
-    splits = assign_splits((entry["id"], entry["object_name"]) for entry in entries)
     for i, entry in enumerate(entries):
-        if entry["split"] != splits[entry["id"]]:
+        if entry["split"] != manifest_split(splits[entry["id"]]):
             raise _fail(
                 _entry_where(path, i, entry),
                 "split",
                 f"the manifest lists {entry['split']!r} but the id puts the episode in "
-                f"{splits[entry['id']]!r} (splits follow from the ids, see assign_splits); "
+                f"{manifest_split(splits[entry['id']])!r} (splits follow from the ids, see "
+                "assign_splits); "
                 "rewrite the manifest with write_episode_dir",
             )
     return sorted(episodes, key=lambda episode: episode.id)
