@@ -14,11 +14,13 @@ traceback of every error.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import logging
 import os
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
 __all__ = ["main"]
 
@@ -656,10 +658,32 @@ def _cmd_train(args: argparse.Namespace) -> int:
         branch_threads=args.branch_threads,
         resume=args.resume is not None,
         seed=seed,
+        validation=_validation_settings(args, args.resume),
         **overrides,
     )
     print(f"run: {path}")
     return 0
+
+
+def _validation_settings(args: argparse.Namespace, resumed: str | None) -> Any:
+    """The run's ValidationSettings from the --eval flags (None: a resumed run's own)."""
+    from grab_suite.runs import ValidationSettings, read_validation_settings
+
+    given = {
+        name: value
+        for name, value in (
+            ("every", args.eval_every),
+            ("episodes", args.eval_episodes),
+            ("score", args.eval_score),
+        )
+        if value is not None
+    }
+    previous = read_validation_settings(resumed) if resumed is not None else None
+    if previous is not None:
+        return dataclasses.replace(previous, **given)
+    if resumed is not None and not given:
+        return None
+    return ValidationSettings(**given)
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
@@ -948,6 +972,28 @@ def _parser() -> argparse.ArgumentParser:
         "instance listens on 127.0.0.1 only",
     )
     p.add_argument("--seed", type=int, default=None)
+    p.add_argument(
+        "--eval-every",
+        type=_non_negative,
+        default=None,
+        metavar="N",
+        help="score the policy's mean action on validation episodes every N batches and "
+        "keep checkpoints/best.pt (default 10; 0: never; a resumed run keeps its own)",
+    )
+    p.add_argument(
+        "--eval-episodes",
+        type=_int_at_least(2),
+        default=None,
+        metavar="N",
+        help="validation episodes scored on, stratified by object (default 48)",
+    )
+    p.add_argument(
+        "--eval-score",
+        choices=("duration", "pareto_margin"),
+        default=None,
+        help="what chooses best.pt: the mean stable duration's change over the baseline "
+        "(default) or the margin over the constant-force Pareto curve",
+    )
     p.add_argument(
         "--action-space",
         default=None,

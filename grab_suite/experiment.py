@@ -43,6 +43,7 @@ REFLEX_NAME = "slip reflex"
 EVALUATION = "evaluation"
 SLIP_VALIDATION = "slip_validation"
 SHORT_RUN = {"batch_size": 2048, "num_envs": 8, "num_minibatches": 16, "checkpoint_every": 2}
+SHORT_RUN_VALIDATION_EPISODES = 12
 
 
 def _time_constants(slip: dict[str, Any]) -> dict[str, dict[str, float]]:
@@ -77,7 +78,13 @@ def run_experiment(
     from grab_suite.analysis.slip_characterization import characterize
     from grab_suite.analysis.slip_validation import validate
     from grab_suite.evaluation import evaluate_controllers, write_evaluation_report
-    from grab_suite.runs import RunSpec, pretrained_run, run_controller, train_run
+    from grab_suite.runs import (
+        RunSpec,
+        ValidationSettings,
+        pretrained_run,
+        run_controller,
+        train_run,
+    )
 
     out_dir = os.fspath(out_dir)
     slip = characterize(os.path.join(out_dir, "slip"), progress=progress)
@@ -103,6 +110,13 @@ def run_experiment(
             workers=workers,
             resume=True,
             progress=progress,
+            # Scored on validation episodes before and after (a few: a check, not a choice).
+            validation=ValidationSettings(
+                every=train_batches,
+                episodes=SHORT_RUN_VALIDATION_EPISODES
+                if max_episodes is None
+                else max(2, min(SHORT_RUN_VALIDATION_EPISODES, max_episodes)),
+            ),
             **{**SHORT_RUN, "batch_size": train_batch_size},
         )
         controllers[SHORT_RUN_NAME] = run_controller(run)

@@ -3,7 +3,17 @@
 A run directory holds what ``grab_suite.agents.ppo.train`` writes
 (``config.json``, ``metrics.csv``, ``tensorboard/``, ``checkpoints/``) plus
 ``run.json``: the task it was trained on (domain, task, split, action space,
-slip horizon), so that evaluation rebuilds the same observations and actions.
+slip horizon), so that evaluation rebuilds the same observations and actions;
+and, when it is scored during training, ``validation.json``: the
+`ValidationSettings` and the ids of the validation episodes it is scored on.
+
+Validation during training (`ValidationEvaluator`): every ``every`` batches
+the policy's mean action replays a fixed, object-stratified set of
+``validation``-split episodes, which the constant-force baseline and its
+overgrip sweep replayed once at the start; ``metrics.csv`` gets the mean
+stable duration, its change over the baseline, the mean grip force and the
+Pareto margin, and ``checkpoints/best.pt`` keeps the policy of the best score.
+The test split is never looked at.
 
 Action spaces:
   grip         ``FingerGripAction``: 5 per-finger grip scales on a residual
@@ -17,9 +27,11 @@ Action spaces:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import json
+import math
 import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -45,20 +57,30 @@ from grab_suite.wrappers import FingerGripAction, ReflexGripAction
 
 __all__ = [
     "ACTION_SPACES",
+    "VALIDATION_SCORES",
     "RunSpec",
+    "ValidationEvaluator",
+    "ValidationSettings",
     "evaluate_run",
     "export_policy",
     "load_run_spec",
     "make_env",
     "policy_actor",
     "pretrained_run",
+    "read_validation_settings",
     "render_policy",
     "run_controller",
     "train_run",
+    "validation_episodes",
 ]
 
 ACTION_SPACES = ("grip", "reflex_grip", "joint")
 _RUN_FILE = "run.json"
+_VALIDATION_FILE = "validation.json"
+# What best.pt is chosen by: the mean stable duration's % change over the
+# constant-force baseline, or the % margin over the constant-force Pareto
+# curve at the policy's grip force (grab_suite.evaluation.compare).
+VALIDATION_SCORES = {"duration": "mean_change_pct", "pareto_margin": "pareto_margin_pct"}
 _EVAL_STREAM = 7  # derive_seed stream of evaluation actors
 
 
@@ -148,6 +170,232 @@ def load_run_spec(run: str | os.PathLike[str]) -> RunSpec:
         raise ValueError(f"{path}: invalid run description ({error})") from None
 
 
+@dataclasses.dataclass(frozen=True)
+class ValidationSettings:
+    """How a run is scored during training (``grab-suite train --eval-every``).
+
+    Attributes:
+      every: Score every this many batches (and before the first); 0: never.
+      episodes: Validation episodes scored on (the first of
+        `validation_episodes`; fewer if the split has fewer).
+      score: What chooses ``best.pt``: a key of `VALIDATION_SCORES`.
+    """
+
+    every: int = 10
+    episodes: int = 48
+    score: str = "duration"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.every, int) or self.every < 0:
+            raise ValueError(f"validation every must be an integer >= 0, got {self.every!r}")
+        if not isinstance(self.episodes, int) or self.episodes < 2:
+            raise ValueError(f"validation episodes must be an integer >= 2, got {self.episodes!r}")
+        if self.score not in VALIDATION_SCORES:
+            raise ValueError(
+                f"unknown validation score {self.score!r}; valid: {', '.join(VALIDATION_SCORES)}"
+            )
+
+
+def validation_episodes(
+    domain: str, n: int | None = None, source: str | os.PathLike[str] | None = None
+) -> list:
+    """The validation episodes a run of ``domain`` is scored on: stratified by object.
+
+    The usable validation episodes of the domain's objects, taken one object
+    at a time in turn (objects by name, each object's episodes by id), so
+    that the first ``n`` hold every object about equally; None: all of them.
+    """
+    from grab_suite.evaluation import domain_episodes
+
+    by_object: dict[str, list] = {}
+    for episode in domain_episodes(domain, source, split="validation"):
+        by_object.setdefault(episode.object_name, []).append(episode)
+    queues = [by_object[name] for name in sorted(by_object)]
+    interleaved = [
+        queue[i]
+        for i in range(max(map(len, queues), default=0))
+        for queue in queues
+        if i < len(queue)
+    ]
+    return interleaved if n is None else interleaved[:n]
+
+
+@dataclasses.dataclass(frozen=True)
+class ReferenceRecord:
+    """What ``evaluation.compare`` reads of a baseline or sweep record (``validation.json``)."""
+
+    episode_id: str
+    stable_duration_s: float
+    mean_grip_force_N: float
+
+
+# (baseline records, overgrip -> the sweep's records at it)
+Reference = tuple[list[ReferenceRecord], dict[float, list[ReferenceRecord]]]
+
+
+def _reference_to_json(reference: Reference) -> dict[str, Any]:
+    baseline, sweep = reference
+
+    def rows(records: Sequence[Any]) -> list[dict[str, Any]]:
+        return [dataclasses.asdict(_as_reference(record)) for record in records]
+
+    return {"baseline": rows(baseline), "sweep": {repr(o): rows(rs) for o, rs in sweep.items()}}
+
+
+def _reference_from_json(fields: Mapping[str, Any]) -> Reference:
+    def records(rows: Sequence[Mapping[str, Any]]) -> list[ReferenceRecord]:
+        out = [ReferenceRecord(**row) for row in rows]
+        for record in out:
+            if not (
+                math.isfinite(record.stable_duration_s) and math.isfinite(record.mean_grip_force_N)
+            ):
+                raise ValueError(f"a record of {record.episode_id!r} is not finite")
+        return out
+
+    sweep = {float(o): records(rows) for o, rows in fields["sweep"].items()}
+    return records(fields["baseline"]), sweep
+
+
+def _as_reference(record: Any) -> ReferenceRecord:
+    return ReferenceRecord(
+        str(record.episode_id), float(record.stable_duration_s), float(record.mean_grip_force_N)
+    )
+
+
+def _evaluation_actor(
+    networks: Any, seed: int, spec: acme.specs.EnvironmentSpec
+) -> acme.core.Actor:
+    return PPOActor(networks, mode="eval", seed=seed)
+
+
+class ValidationEvaluator:
+    """Scores a run's policy on validation episodes (an ``ppo.train`` `Evaluator`).
+
+    The baseline and the overgrip sweep (``SWEEP_OVERGRIPS``) are replayed on
+    the episodes at the first call; each call then replays them with the
+    policy's mean action on the run's task and compares (``evaluation.compare``).
+    Nothing here draws from torch's or the learner's random state.
+    """
+
+    columns = (
+        "val_episodes",
+        "val_stable_duration_s",
+        "val_change_pct",
+        "val_mean_grip_force_N",
+        "val_pareto_margin_pct",
+        "val_score",
+    )
+
+    def __init__(
+        self,
+        spec: RunSpec,
+        settings: ValidationSettings,
+        *,
+        seed: int = 0,
+        workers: int = 1,
+        source: str | os.PathLike[str] | None = None,
+        reference: Reference | None = None,
+    ) -> None:
+        if settings.every < 1:
+            raise ValueError("a ValidationEvaluator needs settings.every >= 1")
+        self.spec = spec
+        self.settings = settings
+        self.every = settings.every
+        self.workers = workers
+        self.episodes = validation_episodes(spec.domain, settings.episodes, source)
+        if len(self.episodes) < 2:
+            raise ValueError(
+                f"only {len(self.episodes)} usable validation episodes for domain "
+                f"{spec.domain!r}: too few to score a run on"
+            )
+        self._seed = derive_seed(seed, _EVAL_STREAM)
+        self._reference = reference
+        if reference is not None:
+            ids = set(self.episode_ids)
+            held = {record.episode_id for record in reference[0]}
+            if held != ids:
+                raise ValueError(
+                    "the reference's baseline holds other episodes than the validation set "
+                    f"({sorted(held ^ ids)[:5]})"
+                )
+
+    @property
+    def episode_ids(self) -> list[str]:
+        return [episode.id for episode in self.episodes]
+
+    def reference(self) -> Reference:
+        """(baseline records, sweep overgrip -> records) on the episodes, replayed once.
+
+        The sweep keeps the episodes feasible at every overgrip (as
+        ``evaluate_controllers`` does); the baseline keeps all.
+        """
+        if self._reference is None:
+            from grab_suite.analysis.baseline import run_baseline
+            from grab_suite.evaluation import SWEEP_OVERGRIPS, _records_by_overgrip
+
+            sweep = _records_by_overgrip(
+                run_baseline(
+                    self.episodes, overgrips=SWEEP_OVERGRIPS, workers=self.workers, progress=False
+                )
+            )
+            baseline = [_as_reference(r) for r in sweep[float(SWEEP_OVERGRIPS[0])]]
+            sweep = {
+                o: [_as_reference(r) for r in rs if not r.infeasible_at] for o, rs in sweep.items()
+            }
+            self._reference = baseline, {o: rs for o, rs in sweep.items() if rs}
+        return self._reference
+
+    def __call__(self, networks: Any) -> dict[str, float]:
+        from grab_suite.evaluation import compare, run_actor
+
+        baseline, sweep = self.reference()
+        controller, kwargs = _controller_of(
+            self.spec, functools.partial(_evaluation_actor, copy.deepcopy(networks), self._seed)
+        )
+        results = run_actor(
+            controller,
+            domain=self.spec.domain,
+            split="validation",
+            source=self.episodes,
+            workers=self.workers,
+            progress=False,
+            **kwargs,
+        )
+        comparison = compare(results, baseline, sweep)
+        margin = comparison.get("pareto_margin_pct")
+        values = {
+            "val_episodes": float(comparison["n_episodes"]),
+            "val_stable_duration_s": comparison["policy_mean_s"],
+            "val_change_pct": comparison["mean_change_pct"],
+            "val_mean_grip_force_N": comparison["policy_mean_grip_force_N"],
+            "val_pareto_margin_pct": math.nan if margin is None else float(margin),
+        }
+        key = {"duration": "val_change_pct", "pareto_margin": "val_pareto_margin_pct"}
+        values["val_score"] = values[key[self.settings.score]]
+        return values
+
+
+def read_validation_settings(run: str | os.PathLike[str]) -> ValidationSettings | None:
+    """The `ValidationSettings` a run is scored with (None: it has no ``validation.json``)."""
+    previous = _read_validation(Path(run))
+    return None if previous is None else previous["settings"]
+
+
+def _read_validation(out: Path) -> dict[str, Any] | None:
+    path = out / _VALIDATION_FILE
+    if not path.exists():
+        return None
+    try:
+        fields = json.loads(path.read_text())
+        settings = ValidationSettings(**fields["settings"])
+        ids = [str(i) for i in fields["episode_ids"]]
+        reference = fields.get("reference")
+        reference = None if reference is None else _reference_from_json(reference)
+    except (json.JSONDecodeError, AttributeError, KeyError, TypeError, ValueError) as error:
+        raise ValueError(f"{path}: invalid validation description ({error})") from None
+    return {"settings": settings, "episode_ids": ids, "reference": reference}
+
+
 def _resumed_config(out: Path, spec: RunSpec, overrides: Mapping[str, Any]) -> PPOConfig | None:
     """The config of the run in ``out`` (None: it has none yet), checked against a resume.
 
@@ -197,6 +445,7 @@ def train_run(
     resume: bool = False,
     progress: bool = True,
     seed: int | None = None,
+    validation: ValidationSettings | None = None,
     **config_overrides: Any,
 ) -> Path:
     """Trains PPO on a run's task; returns the run directory.
@@ -219,11 +468,15 @@ def train_run(
         with what it was trained with.
       progress: Show a progress bar.
       seed: The config's seed (default: the config's).
+      validation: Score the policy on validation episodes during training
+        (`ValidationSettings`; ``every=0``: not at all). Default: a resumed
+        run's own settings (none for a run without ``validation.json``), else
+        ``ValidationSettings()``.
       config_overrides: More ``PPOConfig`` fields.
 
     Raises:
       FileExistsError: ``out`` holds a run and ``resume`` is False.
-      ValueError: resuming with a different spec or config.
+      ValueError: resuming with a different spec, config or validation.
     """
     out = Path(out)
     if seed is not None:
@@ -238,7 +491,46 @@ def train_run(
     if saved is not None:
         config = saved
     config = check_run_dir(out, config, num_batches=num_batches, resume=resume)
+    previous = _read_validation(out) if resume else None
+    if previous is not None and validation is not None and validation != previous["settings"]:
+        changed = [
+            f"validation {field.name}={getattr(previous['settings'], field.name)!r} "
+            f"(given {getattr(validation, field.name)!r})"
+            for field in dataclasses.fields(ValidationSettings)
+            if getattr(previous["settings"], field.name) != getattr(validation, field.name)
+        ]
+        raise ValueError(
+            f"{out / _VALIDATION_FILE}: the run was trained with {', '.join(changed)}; resume "
+            "it without those settings or train into a new folder"
+        )
+    if validation is None and previous is not None:
+        validation = previous["settings"]
+    elif validation is None:  # a run from before validation.json is resumed as it was
+        existing = resume and (out / "config.json").exists()
+        validation = ValidationSettings(every=0) if existing else ValidationSettings()
+    evaluator = None
+    if validation.every > 0:
+        evaluator = ValidationEvaluator(
+            spec,
+            validation,
+            seed=config.seed,
+            workers=workers,
+            reference=None if previous is None else previous["reference"],
+        )
+        if previous is not None and evaluator.episode_ids != previous["episode_ids"]:
+            raise ValueError(
+                f"{out / _VALIDATION_FILE}: the run was scored on other validation episodes "
+                "than the episode set gives now; train a new run"
+            )
     fileio.write_json(out / _RUN_FILE, dataclasses.asdict(spec))
+    description: dict[str, Any] = {"settings": dataclasses.asdict(validation), "episode_ids": []}
+    if evaluator is not None:
+        # The baseline and its sweep are replayed once per run, and kept for a resume.
+        description.update(
+            episode_ids=evaluator.episode_ids,
+            reference=_reference_to_json(evaluator.reference()),
+        )
+    fileio.write_json(out / _VALIDATION_FILE, description)
     factory = functools.partial(make_env, spec)
     collector = make_collector(factory, config, workers, ray_address, branch_threads=branch_threads)
     try:
@@ -251,21 +543,27 @@ def train_run(
             resume=resume,
             progress=progress,
             torch_threads=1,
+            evaluator=evaluator,
         )
     finally:
         collector.close()
 
 
 def _make_policy_actor(
-    checkpoint: str, mode: str, spec: acme.specs.EnvironmentSpec
+    path: str, mode: str, checkpoint: str, spec: acme.specs.EnvironmentSpec
 ) -> acme.core.Actor:
-    networks, config = load_policy(checkpoint)
+    networks, config = load_policy(path, checkpoint)
     return PPOActor(networks, mode=mode, seed=derive_seed(config.seed, _EVAL_STREAM))
 
 
-def policy_actor(checkpoint: str | os.PathLike[str], mode: str = "eval") -> Callable[..., Any]:
-    """A picklable actor factory (for ``run_actor``) of a checkpoint or run directory."""
-    return functools.partial(_make_policy_actor, os.fspath(checkpoint), mode)
+def policy_actor(
+    path: str | os.PathLike[str], mode: str = "eval", checkpoint: str = "latest.pt"
+) -> Callable[..., Any]:
+    """A picklable actor factory (for ``run_actor``) of a checkpoint file or run directory.
+
+    ``checkpoint`` picks a run directory's checkpoint (``latest.pt``, ``best.pt``...).
+    """
+    return functools.partial(_make_policy_actor, os.fspath(path), mode, checkpoint)
 
 
 def splits_of(split: str) -> Sequence[str]:
@@ -287,15 +585,20 @@ def pretrained_run() -> Path:
 
 
 def run_controller(
-    run: str | os.PathLike[str],
+    run: str | os.PathLike[str], checkpoint: str = "latest.pt"
 ) -> tuple[Callable[..., Any], dict[str, Any]]:
     """A run's policy as ``evaluate_controllers`` takes it: (actor factory, ``run_actor`` kwargs).
 
     The policy acts with its mean action on the run's task, wrapped for the
     run's action space.
     """
-    spec = load_run_spec(run)
-    return policy_actor(run), {
+    return _controller_of(load_run_spec(run), policy_actor(run, checkpoint=checkpoint))
+
+
+def _controller_of(
+    spec: RunSpec, make_actor: Callable[..., Any]
+) -> tuple[Callable[..., Any], dict[str, Any]]:
+    return make_actor, {
         "task": spec.task,
         "wrap": wrapper_for(spec),
         "action_mode": spec.action_mode,

@@ -13,6 +13,7 @@ from grab_suite.runs import RunSpec, load_run_spec, train_run
 # A tiny run: one environment, 32-step batches.
 TINY = ["--config", "quick", "--task", "stabilize_exponential_noslip"]
 TINY += ["--set", "num_envs=1", "--set", "batch_size=32", "--set", "num_minibatches=2"]
+TINY += ["--eval-every", "0"]  # validation during training: tests/test_runs.py
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +68,7 @@ def test_refused_train_leaves_the_run_untouched(run, capsys):
         (["--action-space", "joint"], "--action-space grip"),
         (["--set", "learning_rate=0.1"], "learning_rate=0.0003"),
         (["--seed", "7"], "seed=0"),
+        (["--eval-every", "3"], "validation every=0 (given 3)"),
     ],
 )
 def test_resume_refuses_a_conflicting_setting(run, capsys, flags, named):

@@ -38,6 +38,7 @@ REQUIRED = {
 def test_train_resume_and_evaluate_from_the_command_line(tmp_path, capsys):
     threads = torch.get_num_threads()
     args = ["--config", "quick", "--task", "stabilize_exponential_noslip", "--set", "num_envs=1"]
+    args += ["--eval-every", "0"]
     assert cli.main(["train", *args, "--out", str(tmp_path / "full"), "--batches", "2"]) == 0
     assert cli.main(["train", *args, "--out", str(tmp_path / "half"), "--batches", "1"]) == 0
     assert cli.main(["train", "--resume", str(tmp_path / "half"), "--batches", "2"]) == 0
@@ -81,7 +82,7 @@ def test_train_resume_and_evaluate_from_the_command_line(tmp_path, capsys):
 @pytest.mark.slow
 def test_training_with_batched_branches_is_the_same_run(tmp_path):
     args = ["--config", "quick", "--task", "stabilize_exponential", "--set", "num_envs=2"]
-    args += ["--set", "batch_size=64", "--batches", "1"]
+    args += ["--set", "batch_size=64", "--batches", "1", "--eval-every", "0"]
     assert cli.main(["train", *args, "--out", str(tmp_path / "plain")]) == 0
     batched = ["--out", str(tmp_path / "batched"), "--branch-threads", "2"]
     assert cli.main(["train", *args, *batched]) == 0
@@ -149,3 +150,81 @@ def test_pretrained_policy_reproduces_its_shipped_headline():
                 episode_id,
             )
         assert sum(got.values()) == pytest.approx(sum(want.values()), rel=5e-3), controller
+
+
+@pytest.mark.slow
+def test_validation_during_training_scores_keeps_the_best_and_resumes(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from grab_suite.agents.ppo import load_policy
+    from grab_suite.agents.ppo.training import read_metrics
+    from grab_suite.evaluation import run_actor
+    from grab_suite.runs import run_controller, validation_episodes
+
+    args = ["--config", "quick", "--task", "stabilize_exponential_noslip"]
+    args += ["--set", "num_envs=1", "--set", "batch_size=128"]
+    scored = ["--eval-every", "1", "--eval-episodes", "3"]
+    assert (
+        cli.main(["train", *args, *scored, "--out", str(tmp_path / "full"), "--batches", "2"]) == 0
+    )
+    assert cli.main(["train", *args, "--eval-every", "0", "--out", str(tmp_path / "plain")]) == 0
+    half = ["--out", str(tmp_path / "half"), "--batches", "1"]
+    assert cli.main(["train", *args, *scored, *half]) == 0
+    assert cli.main(["train", "--resume", str(tmp_path / "half"), "--batches", "2"]) == 0
+
+    # Scoring does not touch what is learned: the same parameters as a run without it.
+    def networks(path):
+        return torch.load(path, weights_only=True)["learner"]["networks"]
+
+    full = networks(tmp_path / "full/checkpoints/latest.pt")
+    for name, other in (
+        ("plain", "plain/checkpoints/ckpt_00002.pt"),
+        ("half", "half/checkpoints/latest.pt"),
+    ):
+        for key, value in networks(tmp_path / other).items():
+            assert torch.equal(value, full[key]), (name, key)
+
+    rows = read_metrics(tmp_path / "full/metrics.csv")
+    assert [row["batch"] for row in rows] == [0, 1, 2] and rows[0]["env_steps"] == 0
+    for row in rows:
+        assert row["val_episodes"] == 3 and row["val_score"] == row["val_change_pct"]
+    assert all(
+        r["val_score"] == s["val_score"]
+        for r, s in zip(rows, read_metrics(tmp_path / "half/metrics.csv"), strict=True)
+    )
+    # The scored episodes are validation episodes, stratified: three objects.
+    description = json.loads((tmp_path / "full/validation.json").read_text())
+    episodes = validation_episodes("all", 3)
+    assert description["episode_ids"] == [e.id for e in episodes]
+    assert len({e.object_name for e in episodes}) == 3
+    validation = {e.id for e in load_episodes(split="validation")}
+    assert set(description["episode_ids"]) <= validation
+    assert not validation & {e.id for e in load_episodes(split="train")}
+    # A row's figures are the checkpoint's, replayed on its own.
+    factory, kwargs = run_controller(tmp_path / "full", "ckpt_00002.pt")
+    replayed = run_actor(
+        factory,
+        source=episodes,
+        progress=False,
+        **kwargs,
+    )
+    mean = sum(r.stable_duration_s for r in replayed) / 3
+    assert rows[2]["val_stable_duration_s"] == pytest.approx(mean, rel=1e-12)
+    # best.pt is the policy of the best score (the first of equal ones).
+    scores = [row["val_score"] for row in rows]
+    best = scores.index(max(scores))
+    best_state = torch.load(tmp_path / "full/checkpoints/best.pt", weights_only=True)
+    assert best_state["learner"]["num_learned_batches"] == best
+    best_networks, _ = load_policy(tmp_path / "full", "best.pt")
+    if best > 0:
+        for key, value in networks(tmp_path / f"full/checkpoints/ckpt_{best:05d}.pt").items():
+            assert torch.equal(best_networks.state_dict()[key], value), key
+    # TensorBoard has the scores.
+    events = EventAccumulator(str(tmp_path / "full/tensorboard"))
+    events.Reload()
+    steps = [e.step for e in events.Scalars("validation/val_score")]
+    assert steps == [0, 1, 2]
+    # A resume with other validation settings is refused, and writes nothing.
+    before = (tmp_path / "half/validation.json").read_bytes()
+    assert cli.main(["train", "--resume", str(tmp_path / "half"), "--eval-every", "2"]) == 2
+    assert (tmp_path / "half/validation.json").read_bytes() == before

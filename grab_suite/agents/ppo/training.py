@@ -3,10 +3,13 @@
 A run directory holds::
 
     config.json                 the PPOConfig; its num_batches is the run's target
-    metrics.csv                 one row per batch, columns `CSV_COLUMNS`
+    metrics.csv                 one row per batch, columns `CSV_COLUMNS` (then the
+                                evaluator's, filled on the batches it scored; row 0
+                                is the policy before training)
     tensorboard/                the same scalars for TensorBoard
     checkpoints/ckpt_XXXXX.pt   after XXXXX batches (every config.checkpoint_every, and the last)
     checkpoints/latest.pt       a copy of the newest checkpoint
+    checkpoints/best.pt         with an evaluator: the policy of its best score so far
 
 Files are written through `grab_suite.fileio`, so a crash or a full disk leaves the
 previous version and no temporary file. Checkpoints load with
@@ -15,21 +18,29 @@ is damaged, from the newest intact ``ckpt_XXXXX.pt``. Because every batch is a
 function of ``(config.seed, batch_index)`` and the learner's saved state (see
 `acting`), a resumed run ends with the same parameters, bit for bit, as an
 uninterrupted one.
+
+An `Evaluator` (``train(evaluator=...)``) scores a copy of the policy every
+``evaluator.every`` batches, and before the first; it must not touch the
+learner's random state, so that a run with one learns what a run without one
+learns, bit for bit. Its best score so far follows from the kept rows of
+``metrics.csv``, so a resumed run keeps ``best.pt`` as an uninterrupted one does.
 """
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import io
 import json
 import logging
+import math
 import os
 import shutil
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Protocol
 
 import dm_env
 import torch
@@ -48,7 +59,18 @@ from grab_suite.agents.ppo.networks import (
     spec_to_dict,
 )
 
-__all__ = ["CSV_COLUMNS", "TIME_COLUMNS", "check_run_dir", "load_policy", "read_config", "train"]
+__all__ = [
+    "BEST",
+    "CSV_COLUMNS",
+    "SCORE_COLUMN",
+    "TIME_COLUMNS",
+    "Evaluator",
+    "check_run_dir",
+    "load_policy",
+    "read_config",
+    "read_metrics",
+    "train",
+]
 
 _log = logging.getLogger(__name__)
 
@@ -56,6 +78,9 @@ _CHECKPOINT_FORMAT = 1
 _CHECKPOINT_KEYS = ("format", "config", "spec", "learner")
 _LEARNER_KEYS = ("networks", "optimizer", "generator", "num_learned_batches")  # Learner.save
 _LATEST = "latest.pt"
+BEST = "best.pt"  # checkpoints/best.pt: the evaluator's best policy so far
+# The evaluator's column that chooses best.pt (higher is better; NaN never is).
+SCORE_COLUMN = "val_score"
 # Columns whose values are wall-clock measurements (the rest are reproducible).
 TIME_COLUMNS = ("collect_time_s", "learning_time_s", "steps_per_s")
 # metrics.csv columns: batch number (1-based), cumulative env steps, episode statistics
@@ -72,6 +97,22 @@ CSV_COLUMNS = (
     *(name for name in METRICS if name != "learning_time_s"),
     *TIME_COLUMNS,
 )
+
+
+class Evaluator(Protocol):
+    """Scores the policy during training (e.g. ``grab_suite.runs.ValidationEvaluator``).
+
+    Attributes:
+      every: Score every this many batches (and before the first).
+      columns: The ``metrics.csv`` columns a call returns, `SCORE_COLUMN` among them.
+    """
+
+    every: int
+    columns: tuple[str, ...]
+
+    def __call__(self, networks: PPONetworks) -> Mapping[str, float]:
+        """The scores of ``networks`` (a copy: the evaluator may keep or change it)."""
+        ...
 
 
 def _write_checkpoint(directory: Path, state: dict[str, Any], num_batches: int) -> Path:
@@ -214,7 +255,7 @@ def check_run_dir(
     return dataclasses.replace(config, num_batches=num_batches)
 
 
-def _read_rows(path: Path, before_batch: int) -> list[dict[str, str]]:
+def _read_rows(path: Path, before_batch: float) -> list[dict[str, str]]:
     """Complete rows of an existing metrics.csv for batches 1..before_batch."""
     if not path.exists():
         return []
@@ -232,9 +273,50 @@ def _read_rows(path: Path, before_batch: int) -> list[dict[str, str]]:
     return [row for number, row in numbered if number is not None and number <= before_batch]
 
 
-def _csv_bytes(rows: Sequence[dict[str, Any]]) -> bytes:
+def read_metrics(path: str | os.PathLike[str]) -> list[dict[str, float]]:
+    """A ``metrics.csv`` as rows of numbers; a column a row leaves empty is NaN.
+
+    Raises:
+      ValueError: a value is not a number (naming the file, row and column).
+    """
+    path = Path(path)
+    rows = []
+    for index, row in enumerate(_read_rows(path, math.inf), start=2):
+        parsed = {}
+        for key, value in row.items():
+            try:
+                parsed[key] = float(value) if value != "" else math.nan
+            except ValueError:
+                raise ValueError(f"{path}: line {index}, column {key}: {value!r} is not a number")
+        rows.append(parsed)
+    return rows
+
+
+def _best_score(rows: Sequence[Mapping[str, Any]]) -> float:
+    scores = []
+    for row in rows:
+        try:
+            scores.append(float(row.get(SCORE_COLUMN) or "nan"))
+        except ValueError:
+            continue
+    scores = [score for score in scores if not math.isnan(score)]
+    return max(scores) if scores else -math.inf
+
+
+def _last_score(rows: Sequence[Mapping[str, Any]]) -> float:
+    for row in reversed(rows):
+        try:
+            score = float(row.get(SCORE_COLUMN) or "nan")
+        except ValueError:
+            continue
+        if not math.isnan(score):
+            return score
+    return math.nan
+
+
+def _csv_bytes(rows: Sequence[dict[str, Any]], columns: Sequence[str] = CSV_COLUMNS) -> bytes:
     text = io.StringIO(newline="")
-    table = csv.DictWriter(text, CSV_COLUMNS, extrasaction="ignore")
+    table = csv.DictWriter(text, columns, extrasaction="ignore")
     table.writeheader()
     table.writerows(rows)
     return text.getvalue().encode()
@@ -250,6 +332,7 @@ def train(
     resume: bool = False,
     progress: bool = True,
     torch_threads: int | None = None,
+    evaluator: Evaluator | None = None,
 ) -> Path:
     """Trains PPO on environments from ``env_factory``; returns the run directory.
 
@@ -268,6 +351,10 @@ def train(
       torch_threads: torch's intra-op threads while training (restored afterwards);
         None leaves them alone. The networks are small: 1 is usually fastest, and on
         a machine shared with other jobs several threads can be >10x slower.
+      evaluator: scores the policy every ``evaluator.every`` batches and before the
+        first (a fresh run's row 0); its columns join ``metrics.csv`` and
+        TensorBoard (``validation/``), and the best `SCORE_COLUMN` so far is kept
+        as ``checkpoints/best.pt``.
 
     Raises:
       FileExistsError: ``out_dir`` holds checkpoints and ``resume`` is False.
@@ -307,8 +394,42 @@ def train(
         _log.info("nothing to resume in %s; starting fresh", out_dir)
 
     rows: list[dict[str, Any]] = _read_rows(metrics_path, start)  # drops rows after it
-    fileio.write_bytes(metrics_path, _csv_bytes(rows))
+    columns = CSV_COLUMNS + (() if evaluator is None else tuple(evaluator.columns))
+    if evaluator is not None and SCORE_COLUMN not in evaluator.columns:
+        raise ValueError(f"the evaluator's columns {evaluator.columns} lack {SCORE_COLUMN!r}")
+    if evaluator is not None and evaluator.every < 1:
+        raise ValueError(f"the evaluator's every must be >= 1, got {evaluator.every}")
+    fileio.write_bytes(metrics_path, _csv_bytes(rows, columns))
     writer = SummaryWriter(str(out_dir / "tensorboard"), purge_step=start + 1 if start else None)
+    best = _best_score(rows)
+
+    def state_now() -> dict[str, Any]:
+        return {
+            "format": _CHECKPOINT_FORMAT,
+            "config": config.to_dict(),
+            "spec": spec_to_dict(spec),
+            "learner": learner.save(),
+        }
+
+    def evaluate(number: int) -> dict[str, float]:
+        """Scores the policy after ``number`` batches; keeps best.pt; returns the columns."""
+        nonlocal best
+        scores = dict(evaluator(copy.deepcopy(networks)))
+        missing = [name for name in evaluator.columns if name not in scores]
+        if missing:
+            raise ValueError(f"the evaluator returned no {', '.join(missing)}")
+        for name in evaluator.columns:
+            writer.add_scalar(f"validation/{name}", scores[name], global_step=number)
+        score = float(scores[SCORE_COLUMN])
+        if not math.isnan(score) and score > best:
+            best = score
+            fileio.write_with(checkpoints / BEST, lambda file: torch.save(state_now(), file))
+            _log.info("best %s %.4f after %d batches: %s", SCORE_COLUMN, score, number, BEST)
+        return {name: scores[name] for name in evaluator.columns}
+
+    if evaluator is not None and start == 0:
+        rows = [{"batch": 0, "env_steps": 0, **evaluate(0)}]
+        fileio.write_bytes(metrics_path, _csv_bytes(rows, columns))
     bar = tqdm(
         range(start, total),
         initial=start,
@@ -317,6 +438,7 @@ def train(
         desc="PPO",
         unit="batch",
     )
+    last_score = _last_score(rows)
     threads = torch.get_num_threads()
     if torch_threads is not None:
         torch.set_num_threads(torch_threads)
@@ -333,11 +455,17 @@ def train(
             row.update(metrics)
             row["collect_time_s"] = collect_time
             row["steps_per_s"] = config.batch_size / (time.perf_counter() - began)
-            rows.append(row)
-            fileio.write_bytes(metrics_path, _csv_bytes(rows))
             for name in CSV_COLUMNS[2:]:
                 writer.add_scalar(f"ppo/{name}", row[name], global_step=number)
-            bar.set_postfix(ret=f"{row['episode_return_mean']:.1f}", kl=f"{row['approx_kl']:.4f}")
+            if evaluator is not None and (number % evaluator.every == 0 or number == total):
+                row.update(evaluate(number))
+                last_score = row[SCORE_COLUMN]
+            rows.append(row)
+            fileio.write_bytes(metrics_path, _csv_bytes(rows, columns))
+            postfix = {"ret": f"{row['episode_return_mean']:.1f}", "kl": f"{row['approx_kl']:.4f}"}
+            if evaluator is not None and not math.isnan(last_score):
+                postfix["val"] = f"{last_score:.3g}"
+            bar.set_postfix(postfix)
             _log.info(
                 "batch %d/%d: return %.3f over %d episodes, actor %.4f, critic %.4f, kl %.5f, "
                 "%.0f steps/s",
@@ -345,13 +473,7 @@ def train(
                 row["actor_loss"], row["critic_loss"], row["approx_kl"], row["steps_per_s"],
             )  # fmt: skip
             if number % config.checkpoint_every == 0 or number == total:
-                state = {
-                    "format": _CHECKPOINT_FORMAT,
-                    "config": config.to_dict(),
-                    "spec": spec_to_dict(spec),
-                    "learner": learner.save(),
-                }
-                path = _write_checkpoint(checkpoints, state, number)
+                path = _write_checkpoint(checkpoints, state_now(), number)
                 _log.info("checkpoint %s", path)
     finally:
         torch.set_num_threads(threads)
@@ -362,11 +484,19 @@ def train(
     return out_dir
 
 
-def load_policy(path_or_run_dir: str | os.PathLike[str]) -> tuple[PPONetworks, PPOConfig]:
-    """The networks (in eval mode) and config of a checkpoint, or a run's latest one."""
+def load_policy(
+    path_or_run_dir: str | os.PathLike[str], checkpoint: str = _LATEST
+) -> tuple[PPONetworks, PPOConfig]:
+    """The networks (in eval mode) and config of a checkpoint file, or of a run's.
+
+    ``checkpoint`` names the file in a run directory's ``checkpoints/``
+    (``latest.pt``, ``best.pt``, ``ckpt_00050.pt``); it is ignored for a file.
+    """
     path = Path(path_or_run_dir)
     if path.is_dir():
-        path = path / "checkpoints" / _LATEST
+        if checkpoint in ("", ".", "..") or Path(checkpoint).name != checkpoint:
+            raise ValueError(f"checkpoint {checkpoint!r} is not a file name in checkpoints/")
+        path = path / "checkpoints" / checkpoint
     state = _read_checkpoint(path, map_location="cpu")
     config = PPOConfig.from_dict(state["config"])
     networks = make_networks(spec_from_dict(state["spec"]), config)
