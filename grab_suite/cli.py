@@ -692,6 +692,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if (args.run is None) == (not args.pretrained):
         raise ValueError("evaluate needs exactly one of --run RUN and --pretrained")
     run = pretrained_run() if args.pretrained else args.run
+    if args.pretrained and args.checkpoint != "latest.pt":
+        raise ValueError("--checkpoint picks a checkpoint of --run; the shipped policy has one")
     splits = [args.split] + ([] if args.no_train or args.split == "train" else ["train"])
     out = evaluate_run(
         run,
@@ -700,6 +702,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         reflex=not args.no_reflex,
         workers=args.workers,
         max_episodes=args.max_episodes,
+        checkpoint=args.checkpoint,
     )
     print(f"report: {out}/report.md")
     return 0
@@ -1023,6 +1026,11 @@ def _parser() -> argparse.ArgumentParser:
         "baseline and its overgrip sweep: evaluation.json, report.md, figures",
     )
     p.add_argument("--run", default=None, help="run directory")
+    p.add_argument(
+        "--checkpoint",
+        default="latest.pt",
+        help="the run's checkpoint: latest.pt, best.pt (chosen on validation), ckpt_00050.pt",
+    )
     p.add_argument("--pretrained", action="store_true", help="the policy shipped in the package")
     p.add_argument("--split", default="test", choices=SPLITS)
     p.add_argument("--no-train", action="store_true", help="skip the train-split histograms")
@@ -1036,7 +1044,82 @@ def _parser() -> argparse.ArgumentParser:
         help=f"per split, for quick runs (>= {MIN_EVALUATION_EPISODES})",
     )
     p.set_defaults(fn=_cmd_evaluate)
+
+    p = sub.add_parser(
+        "plan",
+        help="an experiment plan (experiments/learning.toml): train its runs over seeds, show "
+        "their status and validation curves, evaluate their best checkpoints",
+    )
+    p.add_argument("action", choices=("run", "status", "curves", "evaluate"))
+    p.add_argument("plan", help="the plan's TOML file")
+    p.add_argument("--parallel", type=_positive, default=2, help="runs trained at once (run)")
+    p.add_argument(
+        "--experiment", action="append", default=None, help="only this experiment (repeatable)"
+    )
+    p.add_argument("--seed", type=int, action="append", default=None, help="only this seed")
+    p.add_argument("--out", default=None, help="figures and report (default: RUNS_DIR/report)")
+    p.add_argument(
+        "--split",
+        default="validation",
+        choices=("validation", "test"),
+        help="evaluate on this split (test: the final tables, once)",
+    )
+    p.add_argument("--checkpoint", default="best.pt", help="each run's checkpoint to evaluate")
+    p.add_argument("--workers", type=_positive, default=2, help="processes (evaluate)")
+    p.add_argument(
+        "--max-episodes",
+        type=_evaluation_episodes,
+        default=None,
+        help=f"episodes evaluated, for quick runs (>= {MIN_EVALUATION_EPISODES})",
+    )
+    p.set_defaults(fn=_cmd_plan)
     return parser
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from grab_suite.plans import (
+        evaluate_plan,
+        plan_status,
+        plot_plan_curves,
+        read_plan,
+        run_plan,
+    )
+
+    plan = read_plan(args.plan)
+    out = args.out if args.out is not None else os.fspath(plan.runs_dir / "report")
+    if args.action == "run":
+        statuses = run_plan(
+            plan, parallel=args.parallel, experiments=args.experiment, seeds=args.seed
+        )
+    elif args.action == "evaluate":
+        data = evaluate_plan(
+            plan,
+            os.path.join(out, args.split),
+            split=args.split,
+            checkpoint=args.checkpoint,
+            workers=args.workers,
+            max_episodes=args.max_episodes,
+        )
+        print(open(os.path.join(out, args.split, "report.md")).read())
+        print(
+            f"report: {os.path.join(out, args.split, 'report.md')} ({data['n_episodes']} episodes)"
+        )
+        return 0
+    else:
+        statuses = plan_status(plan)
+    if args.action == "curves":
+        for path in plot_plan_curves(plan, out):
+            print(path)
+        return 0
+    print("| run | batches | env steps | best validation score | at batch |")
+    print("|---|---|---|---|---|")
+    for s in statuses:
+        best = "" if s.best_batch is None else f"{s.best_score:+.1f}"
+        print(
+            f"| {s.experiment}/seed{s.seed} | {s.batches_done}/{s.batches} | {s.env_steps} | "
+            f"{best} | {'' if s.best_batch is None else s.best_batch} |"
+        )
+    return 0
 
 
 def _one_line(error: BaseException) -> str:

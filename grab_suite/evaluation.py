@@ -500,24 +500,32 @@ def write_evaluation_report(
 
 
 def plot_training_curves(run: str | os.PathLike[str], out: str | os.PathLike[str]) -> str:
-    """Fig. 4.5 style: return, losses, KL and explained variance per batch of a run."""
-    import csv
+    """Fig. 4.5 style: return, losses, KL and explained variance per batch of a run.
 
+    A run scored during training adds its validation score (``val_score``).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    with open(os.path.join(run, "metrics.csv")) as f:
-        rows = list(csv.DictReader(f))
-    steps = np.array([float(r["env_steps"]) for r in rows])
-    fig, axes = plt.subplots(1, 5, figsize=(20, 3.4))
-    for ax, key, label in zip(
-        axes,
-        ("episode_return_mean", "actor_loss", "critic_loss", "approx_kl", "explained_variance"),
-        ("mean episode return", "actor loss", "critic loss", "approx KL", "explained variance"),
-    ):
-        ax.plot(steps, [float(r[key]) for r in rows])
+    from grab_suite.agents.ppo.training import SCORE_COLUMN, read_metrics
+
+    rows = read_metrics(os.path.join(run, "metrics.csv"))
+    panels = [
+        ("episode_return_mean", "mean episode return"),
+        ("actor_loss", "actor loss"),
+        ("critic_loss", "critic loss"),
+        ("approx_kl", "approx KL"),
+        ("explained_variance", "explained variance"),
+    ]
+    if any(not np.isnan(r.get(SCORE_COLUMN, np.nan)) for r in rows):
+        panels.append((SCORE_COLUMN, "validation score"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.4))
+    for ax, (key, label) in zip(axes, panels, strict=True):
+        points = [(r["env_steps"], r.get(key, np.nan)) for r in rows]
+        points = [(x, y) for x, y in points if not np.isnan(y)]
+        ax.plot(*zip(*points, strict=True), "o-" if key == SCORE_COLUMN else "-")
         ax.set(xlabel="environment steps", title=label)
     return _save_figure(fig, out, "fig4_5_training.png")
 

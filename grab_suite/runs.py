@@ -619,19 +619,21 @@ def evaluate_run(
     workers: int = 1,
     max_episodes: int | None = None,
     progress: bool = True,
+    checkpoint: str = "latest.pt",
 ) -> Path:
     """Evaluates a run's policy (and the slip reflex) against the baseline; writes the report.
 
     The policy acts with its mean action on the run's task; the reflex on
     ``stabilize_exponential`` (its slip inputs) with residual joint forces.
     Every controller sees the same episodes, and the constant-force sweep
-    (``SWEEP_OVERGRIPS``) runs on them too. Returns the report folder.
+    (``SWEEP_OVERGRIPS``) runs on them too. ``checkpoint`` picks the run's
+    checkpoint (``best.pt``: the one chosen on validation). Returns the report folder.
     """
     from grab_suite.agents.reflex import SlipReflex
     from grab_suite.evaluation import evaluate_controllers, write_evaluation_report
 
     spec = load_run_spec(run)
-    controllers = {"policy": run_controller(run)}
+    controllers = {"policy": run_controller(run, checkpoint)}
     if reflex:
         controllers["slip reflex"] = (SlipReflex, {"task": "stabilize_exponential"})
     evaluation = evaluate_controllers(

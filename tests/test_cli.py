@@ -188,7 +188,10 @@ def test_distill_slip_writes_a_predictor_the_preset_format_reads(capsys, tmp_pat
     args = ["distill-slip", "--out", str(out), "--every", "400", "--epochs", "2"]
     assert cli.main([*args, "--workers", "1", "--fidelity-every", "0"]) == 0
     printed = capsys.readouterr().out
-    assert "states with contact from 3 train episodes" in printed
+    from grab_suite.transfer import usable_episodes
+
+    sampled = len(usable_episodes(split="train")[::400])  # one in every 400
+    assert f"states with contact from {sampled} train episodes" in printed
     predictor = load_distilled(out)
     assert predictor.n_segments == 15 and predictor.horizon == 100
     assert (tmp_path / "slip.loss.png").stat().st_size > 0

@@ -1,0 +1,641 @@
+"""Experiment plans: named PPO runs over seeds, trained, chosen on validation, judged on test.
+
+A plan is a TOML file (``experiments/learning.toml`` is the suite's own)::
+
+    runs_dir = "runs/learning"        # inside the plan's folder
+    seeds = [0, 1, 2]
+
+    [validation]                      # ValidationSettings of every run
+    every = 20
+    episodes = 81
+    score = "duration"
+
+    [experiments.slip]
+    title = "PPO with slip inputs"
+    config = "improved"               # RunSpec fields: config, domain, task,
+    task = "stabilize_exponential"    # action_space, action_mode, slip_horizon,
+    action_space = "grip"             # slip_prediction
+    batches = 250
+    set = { reward_scale = 0.1 }      # PPOConfig overrides
+
+    [[comparisons]]                   # paired, over the same episodes, seeds pooled
+    name = "value of slip inputs"
+    a = "slip"
+    b = "noslip"
+
+``run_plan`` trains every (experiment, seed) that is not finished, a few at a
+time, each as its own ``grab-suite train`` process (``--resume`` when the run
+folder already holds one, so an interrupted plan continues exactly where its
+checkpoints left it). ``plan_status`` says how far each run is;
+``plot_plan_curves`` draws the validation curves of all seeds of each
+experiment; ``evaluate_plan`` evaluates each run's ``best.pt`` (chosen on
+validation) and the slip reflex against the constant-force baseline on a
+split, and adds the paired comparisons. The test split is for the final
+tables only: nothing here chooses on it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import subprocess
+import sys
+from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomllib
+from scipy import stats
+from tqdm.auto import tqdm
+
+from grab_suite import fileio
+from grab_suite.agents.ppo import get_config
+from grab_suite.runs import RunSpec, ValidationSettings
+
+__all__ = [
+    "Comparison",
+    "Plan",
+    "PlannedExperiment",
+    "RunStatus",
+    "evaluate_plan",
+    "paired_comparison",
+    "plan_status",
+    "plot_plan_curves",
+    "read_plan",
+    "run_plan",
+]
+
+_SPEC_KEYS = ("config", "domain", "task", "action_space", "action_mode", "slip_horizon")
+_SPEC_KEYS += ("slip_prediction",)
+_EXPERIMENT_KEYS = ("title", "batches", "set", *_SPEC_KEYS)
+_PLAN_KEYS = ("runs_dir", "seeds", "validation", "experiments", "comparisons", "title")
+_BOOTSTRAP_RESAMPLES = 10_000
+REFLEX = "slip reflex"  # the non-learned controller every plan is compared with
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannedExperiment:
+    """One experiment of a plan: a run spec and config, trained once per seed."""
+
+    name: str
+    title: str
+    spec: RunSpec
+    batches: int
+    overrides: Mapping[str, Any]
+
+    @property
+    def steps(self) -> int:
+        """Environment steps of one run."""
+        return get_config(self.spec.config, **self.overrides).batch_size * self.batches
+
+
+@dataclasses.dataclass(frozen=True)
+class Comparison:
+    """A paired comparison: experiment ``a`` against ``b`` (an experiment or `REFLEX`)."""
+
+    name: str
+    a: str
+    b: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """A parsed plan file (`read_plan`)."""
+
+    path: Path
+    title: str
+    runs_dir: Path
+    seeds: tuple[int, ...]
+    validation: ValidationSettings
+    experiments: Mapping[str, PlannedExperiment]
+    comparisons: tuple[Comparison, ...]
+
+    def run_dir(self, experiment: str, seed: int) -> Path:
+        """The run folder of one experiment and seed."""
+        return self.runs_dir / experiment / f"seed{seed}"
+
+    def runs(self) -> list[tuple[str, int]]:
+        """Every (experiment, seed), seed by seed: all experiments of seed 0 come first."""
+        return [(name, seed) for seed in self.seeds for name in self.experiments]
+
+
+def _fail(path: Path, key: str, why: str) -> ValueError:
+    return ValueError(f"{path}: {key} {why}")
+
+
+def read_plan(path: str | os.PathLike[str]) -> Plan:
+    """Reads and checks a plan file.
+
+    Raises:
+      FileNotFoundError: no such file.
+      ValueError: not TOML, an unknown or missing key, a bad value, a run folder
+        outside the plan's folder, or a comparison naming an unknown experiment;
+        the message names the file and the key.
+    """
+    path = Path(path)
+    try:
+        fields = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise ValueError(f"{path}: not valid TOML ({error})") from None
+    unknown = sorted(set(fields) - set(_PLAN_KEYS))
+    if unknown:
+        raise _fail(path, ", ".join(unknown), f"unknown; valid: {', '.join(_PLAN_KEYS)}")
+    folder = path.parent.resolve()
+    runs_dir = (folder / str(fields.get("runs_dir", "runs"))).resolve()
+    if os.path.commonpath([folder, runs_dir]) != str(folder):
+        raise _fail(path, "runs_dir", f"{runs_dir} lies outside the plan's folder {folder}")
+    seeds = fields.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or not all(type(s) is int for s in seeds):
+        raise _fail(path, "seeds", f"must be a non-empty list of integers, got {seeds!r}")
+    if len(set(seeds)) != len(seeds):
+        raise _fail(path, "seeds", f"lists a seed twice: {seeds}")
+    try:
+        validation = ValidationSettings(**fields.get("validation", {}))
+    except (TypeError, ValueError) as error:
+        raise _fail(path, "validation", f"is invalid ({error})") from None
+    raw = fields.get("experiments")
+    if not isinstance(raw, dict) or not raw:
+        raise _fail(path, "experiments", "must be a table of one or more experiments")
+    experiments = {name: _experiment(path, name, entry) for name, entry in raw.items()}
+    comparisons = []
+    for i, entry in enumerate(fields.get("comparisons", [])):
+        where = f"comparisons[{i}]"
+        if not isinstance(entry, dict) or set(entry) != {"name", "a", "b"}:
+            raise _fail(path, where, "must have exactly the keys name, a and b")
+        for side in ("a", "b"):
+            if entry[side] not in experiments and not (side == "b" and entry[side] == REFLEX):
+                raise _fail(
+                    path,
+                    f"{where}.{side}",
+                    f"names {entry[side]!r}, not an experiment ({', '.join(experiments)}"
+                    + (f" or {REFLEX!r})" if side == "b" else ")"),
+                )
+        comparisons.append(Comparison(str(entry["name"]), entry["a"], entry["b"]))
+    return Plan(
+        path=path,
+        title=str(fields.get("title", path.stem)),
+        runs_dir=runs_dir,
+        seeds=tuple(seeds),
+        validation=validation,
+        experiments=experiments,
+        comparisons=tuple(comparisons),
+    )
+
+
+def _experiment(path: Path, name: str, entry: Any) -> PlannedExperiment:
+    where = f"experiments.{name}"
+    if not isinstance(entry, dict):
+        raise _fail(path, where, "must be a table")
+    if not name.replace("_", "").isalnum() or not name.isascii():
+        raise _fail(path, where, "needs a name of letters, digits and _ (it names a folder)")
+    unknown = sorted(set(entry) - set(_EXPERIMENT_KEYS))
+    if unknown:
+        raise _fail(path, f"{where}.{unknown[0]}", f"unknown; valid: {', '.join(_EXPERIMENT_KEYS)}")
+    batches = entry.get("batches")
+    if type(batches) is not int or batches < 1:
+        raise _fail(path, f"{where}.batches", f"must be a positive integer, got {batches!r}")
+    overrides = entry.get("set", {})
+    if not isinstance(overrides, dict) or {"seed", "num_batches"} & set(overrides):
+        raise _fail(
+            path, f"{where}.set", "must be a table of PPOConfig fields but seed, num_batches"
+        )
+    spec_fields = {key: entry[key] for key in _SPEC_KEYS if key in entry}
+    try:
+        spec = RunSpec.for_config(spec_fields.pop("config", RunSpec.config), **spec_fields)
+        get_config(spec.config, **overrides)
+    except (TypeError, ValueError) as error:
+        raise _fail(path, where, f"is invalid ({error})") from None
+    return PlannedExperiment(name, str(entry.get("title", name)), spec, batches, dict(overrides))
+
+
+# -- running -------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class RunStatus:
+    """How far one run of a plan is."""
+
+    experiment: str
+    seed: int
+    path: Path
+    batches_done: int
+    batches: int
+    env_steps: int
+    best_score: float
+    best_batch: int | None
+
+    @property
+    def finished(self) -> bool:
+        return self.batches_done >= self.batches
+
+
+def _rows(run: Path) -> list[dict[str, float]]:
+    from grab_suite.agents.ppo.training import read_metrics
+
+    path = run / "metrics.csv"
+    return read_metrics(path) if path.exists() else []
+
+
+def plan_status(plan: Plan) -> list[RunStatus]:
+    """Every run of the plan, in `Plan.runs` order, from its ``metrics.csv``."""
+    out = []
+    for name, seed in plan.runs():
+        run = plan.run_dir(name, seed)
+        rows = _rows(run)
+        trained = [r for r in rows if r["batch"] >= 1]
+        scored = [r for r in rows if not math.isnan(r.get("val_score", math.nan))]
+        best = max(scored, key=lambda r: r["val_score"], default=None)  # first of equals
+        out.append(
+            RunStatus(
+                experiment=name,
+                seed=seed,
+                path=run,
+                batches_done=int(trained[-1]["batch"]) if trained else 0,
+                batches=plan.experiments[name].batches,
+                env_steps=int(trained[-1]["env_steps"]) if trained else 0,
+                best_score=best["val_score"] if best else math.nan,
+                best_batch=int(best["batch"]) if best else None,
+            )
+        )
+    return out
+
+
+def train_command(plan: Plan, experiment: str, seed: int) -> list[str]:
+    """The ``grab-suite train`` command line of one run (``--resume`` if it has begun)."""
+    entry = plan.experiments[experiment]
+    run = plan.run_dir(experiment, seed)
+    command = [sys.executable, "-m", "grab_suite.cli", "train", "--batches", str(entry.batches)]
+    if (run / "run.json").exists() and (run / "config.json").exists():
+        return [*command, "--resume", str(run)]
+    spec = entry.spec
+    command += ["--out", str(run), "--seed", str(seed), "--config", spec.config]
+    command += ["--domain", spec.domain, "--task", spec.task, "--action-space", spec.action_space]
+    command += ["--slip-horizon", str(spec.slip_horizon), "--slip-prediction", spec.slip_prediction]
+    validation = plan.validation
+    command += ["--eval-every", str(validation.every), "--eval-episodes", str(validation.episodes)]
+    command += ["--eval-score", validation.score]
+    for key, value in entry.overrides.items():
+        command += ["--set", f"{key}={_json(value)}"]
+    return command
+
+
+def _json(value: Any) -> str:
+    import json
+
+    return json.dumps(value)
+
+
+def run_plan(
+    plan: Plan,
+    *,
+    parallel: int = 2,
+    experiments: Sequence[str] | None = None,
+    seeds: Sequence[int] | None = None,
+    progress: bool = True,
+) -> list[RunStatus]:
+    """Trains the plan's unfinished runs, ``parallel`` at a time; returns `plan_status`.
+
+    Each run is a ``grab-suite train`` process with one torch thread, writing
+    its log to ``train.log`` in its folder. A run that fails is reported at the
+    end (``ChildProcessError`` naming it and its log) after the others have finished.
+    """
+    if parallel < 1:
+        raise ValueError(f"parallel must be >= 1, got {parallel}")
+    for name in experiments or ():
+        if name not in plan.experiments:
+            raise ValueError(f"unknown experiment {name!r}; valid: {', '.join(plan.experiments)}")
+    for seed in seeds or ():
+        if seed not in plan.seeds:
+            raise ValueError(f"seed {seed} is not one of the plan's {list(plan.seeds)}")
+    todo = [
+        (status.experiment, status.seed)
+        for status in plan_status(plan)
+        if not status.finished
+        and (experiments is None or status.experiment in experiments)
+        and (seeds is None or status.seed in seeds)
+    ]
+    environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    bar = tqdm(total=len(todo), desc="plan", unit="run", disable=not progress)
+
+    def train(item: tuple[str, int]) -> tuple[tuple[str, int], int]:
+        run = plan.run_dir(*item)
+        run.mkdir(parents=True, exist_ok=True)
+        with (run / "train.log").open("a") as log:
+            code = subprocess.run(
+                train_command(plan, *item),
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=environment,
+                check=False,
+            ).returncode
+        bar.update()
+        return item, code
+
+    with ThreadPoolExecutor(parallel) as pool:
+        codes = list(pool.map(train, todo))
+    bar.close()
+    failed = [f"{name}/seed{seed} (see {plan.run_dir(name, seed) / 'train.log'})"
+              for (name, seed), code in codes if code != 0]  # fmt: skip
+    if failed:
+        raise ChildProcessError(f"runs failed: {', '.join(failed)}")
+    return plan_status(plan)
+
+
+# -- curves --------------------------------------------------------------------
+
+
+def plot_plan_curves(plan: Plan, out: str | os.PathLike[str]) -> list[str]:
+    """One figure per experiment: the validation score and batch return of every seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for name, entry in plan.experiments.items():
+        fig, (score, returns) = plt.subplots(1, 2, figsize=(11, 3.6))
+        for seed in plan.seeds:
+            rows = _rows(plan.run_dir(name, seed))
+            scored = [
+                (r["env_steps"], r["val_score"])
+                for r in rows
+                if not math.isnan(r.get("val_score", math.nan))
+            ]
+            trained = [(r["env_steps"], r["episode_return_mean"]) for r in rows if r["batch"] >= 1]
+            if scored:
+                score.plot(*zip(*scored, strict=True), "o-", ms=3, label=f"seed {seed}")
+            if trained:
+                returns.plot(*zip(*trained, strict=True), lw=0.8, label=f"seed {seed}")
+        score.axhline(0.0, color="grey", lw=0.8, ls=":")
+        metric = {
+            "duration": "change in mean stable duration (%)",
+            "pareto_margin": "Pareto margin (%)",
+        }
+        score.set(
+            xlabel="environment steps",
+            ylabel=metric[plan.validation.score],
+            title=f"{entry.title}: validation",
+        )
+        returns.set(
+            xlabel="environment steps", ylabel="mean episode return", title="training batches"
+        )
+        for ax in (score, returns):
+            if ax.lines:
+                ax.legend(fontsize=8)
+        paths.append(os.fspath(fileio.write_figure(Path(out) / f"curves_{name}.png", fig)))
+        plt.close(fig)
+    return paths
+
+
+# -- evaluation ----------------------------------------------------------------
+
+
+def paired_comparison(
+    a: Mapping[str, Sequence[float]],
+    b: Mapping[str, Sequence[float]],
+    *,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """``a`` against ``b`` over the episodes both hold, seeds pooled.
+
+    ``a`` and ``b`` map an episode id to the stable durations of its seeds
+    (one value for a non-learned controller). Each episode's durations are
+    averaged over seeds; the difference of the means is given in s and in %
+    of ``b``'s mean, with a paired bootstrap 95% interval over episodes
+    (scipy), the fraction of episodes where ``a`` is longer, and the
+    Wilcoxon signed-rank p-value.
+    """
+    ids = sorted(set(a) & set(b))
+    if len(ids) < 2:
+        raise ValueError("a paired comparison needs at least two common episodes")
+    x = np.array([np.mean(a[i]) for i in ids])
+    y = np.array([np.mean(b[i]) for i in ids])
+
+    def pct(xi: np.ndarray, yi: np.ndarray, axis: int = -1) -> np.ndarray:
+        return 100.0 * (xi.mean(axis=axis) - yi.mean(axis=axis)) / yi.mean(axis=axis)
+
+    ci = stats.bootstrap(
+        (x, y),
+        pct,
+        paired=True,
+        vectorized=True,
+        n_resamples=_BOOTSTRAP_RESAMPLES,
+        confidence_level=0.95,
+        method="percentile",
+        rng=np.random.default_rng(seed),
+    ).confidence_interval
+    difference = x - y
+    wilcoxon = stats.wilcoxon(x, y).pvalue if np.any(difference != 0) else 1.0
+    return {
+        "n_episodes": len(ids),
+        "a_mean_s": float(x.mean()),
+        "b_mean_s": float(y.mean()),
+        "difference_s": float(difference.mean()),
+        "difference_pct": float(pct(x, y)),
+        "ci95_pct": [float(ci.low), float(ci.high)],
+        "fraction_a_longer": float(np.mean(difference > 0)),
+        "fraction_b_longer": float(np.mean(difference < 0)),
+        "wilcoxon_p": float(wilcoxon),
+    }
+
+
+def evaluate_plan(
+    plan: Plan,
+    out: str | os.PathLike[str],
+    *,
+    split: str = "test",
+    checkpoint: str = "best.pt",
+    workers: int = 1,
+    max_episodes: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluates every run's ``checkpoint`` and the slip reflex on ``split``; writes the report.
+
+    Every controller replays the same episodes as the constant-force baseline
+    and its overgrip sweep (``evaluation.evaluate_controllers``). Beside each
+    run's comparison with the baseline, the seeds of an experiment are pooled
+    (each episode's duration averaged over seeds) and the plan's comparisons
+    are paired over episodes (`paired_comparison`). The best experiment is
+    the one with the highest mean validation score of its chosen checkpoints
+    (never the split evaluated here), and it is compared with the reflex.
+    Writes ``plan_evaluation.json`` and ``report.md``; returns the JSON's data.
+    """
+    from grab_suite.agents.reflex import SlipReflex
+    from grab_suite.evaluation import compare, evaluate_controllers
+    from grab_suite.runs import run_controller
+
+    statuses = plan_status(plan)
+    missing = [
+        f"{s.experiment}/seed{s.seed}"
+        for s in statuses
+        if not (s.path / "checkpoints" / checkpoint).exists()
+    ]
+    if missing:
+        raise FileNotFoundError(f"no checkpoints/{checkpoint} in runs {', '.join(missing)}")
+    controllers: dict[str, Any] = {
+        f"{s.experiment}/seed{s.seed}": run_controller(s.path, checkpoint) for s in statuses
+    }
+    controllers[REFLEX] = (SlipReflex, {"task": "stabilize_exponential"})
+    evaluation = evaluate_controllers(
+        controllers,
+        splits=(split,),
+        max_episodes=max_episodes,
+        workers=workers,
+        progress=progress,
+        domain=_one_domain(plan),
+    )[split]
+    durations: dict[str, dict[str, list[float]]] = {}
+    for name, results in evaluation["results"].items():
+        experiment = name.split("/")[0] if name != REFLEX else REFLEX
+        for r in results:
+            durations.setdefault(experiment, {}).setdefault(r.episode_id, []).append(
+                r.stable_duration_s
+            )
+    pooled = {}
+    for experiment in (*plan.experiments, REFLEX):
+        names = [
+            n for n in evaluation["results"] if n == experiment or n.startswith(f"{experiment}/")
+        ]
+        results = [r for n in names for r in evaluation["results"][n]]
+        pooled[experiment] = _pooled(results, evaluation["baseline"], evaluation["sweep"])
+    validation_scores = {
+        name: float(np.mean([s.best_score for s in statuses if s.experiment == name]))
+        for name in plan.experiments
+    }
+    best = max(validation_scores, key=validation_scores.get)
+    comparisons = {
+        c.name: {"a": c.a, "b": c.b, **paired_comparison(durations[c.a], durations[c.b])}
+        for c in plan.comparisons
+    }
+    comparisons[f"best learned ({best}) vs {REFLEX}"] = {
+        "a": best,
+        "b": REFLEX,
+        **paired_comparison(durations[best], durations[REFLEX]),
+    }
+    data = {
+        "plan": plan.title,
+        "split": split,
+        "checkpoint": checkpoint,
+        "n_episodes": len(evaluation["baseline"]),
+        "baseline_mean_s": float(np.mean([r.stable_duration_s for r in evaluation["baseline"]])),
+        "runs": {
+            name: compare(results, evaluation["baseline"], evaluation["sweep"])
+            for name, results in evaluation["results"].items()
+        },
+        "experiments": pooled,
+        "validation_scores": validation_scores,
+        "best_experiment": best,
+        "comparisons": comparisons,
+        "steps": {
+            f"{s.experiment}/seed{s.seed}": {"env_steps": s.env_steps, "best_batch": s.best_batch}
+            for s in statuses
+        },
+        "episodes": {
+            name: {r.episode_id: r.stable_duration_s for r in results}
+            for name, results in evaluation["results"].items()
+        },
+    }
+    out = Path(out)
+    fileio.write_json(out / "plan_evaluation.json", data)
+    fileio.write_text(out / "report.md", _report(plan, data))
+    return data
+
+
+def _one_domain(plan: Plan) -> str:
+    domains = {entry.spec.domain for entry in plan.experiments.values()}
+    if len(domains) != 1:
+        raise ValueError(
+            f"a plan's experiments must share one domain to be compared, got {domains}"
+        )
+    return domains.pop()
+
+
+def _pooled(
+    results: Sequence[Any], baseline: Sequence[Any], sweep: Mapping[float, Any]
+) -> dict[str, Any]:
+    """``compare`` of an experiment's seeds pooled: each episode's seeds averaged."""
+    from grab_suite.evaluation import compare
+
+    by_id: dict[str, list[Any]] = {}
+    for r in results:
+        by_id.setdefault(r.episode_id, []).append(r)
+    averaged = [
+        dataclasses.replace(
+            rs[0],
+            stable_duration_s=float(np.mean([r.stable_duration_s for r in rs])),
+            mean_grip_force_N=float(np.mean([r.mean_grip_force_N for r in rs])),
+        )
+        for rs in by_id.values()
+    ]
+    out = compare(averaged, baseline, sweep)
+    out["n_seeds"] = len(results) // max(len(by_id), 1)
+    return out
+
+
+def _pct(value: float | None) -> str:
+    return (
+        "n/a"
+        if value is None or (isinstance(value, float) and math.isnan(value))
+        else f"{value:+.1f}"
+    )
+
+
+def _report(plan: Plan, data: Mapping[str, Any]) -> str:
+    lines = [
+        f"# {plan.title}: {data['split']} split",
+        "",
+        f"{data['n_episodes']} episodes; every controller replays the same ones as the "
+        f"constant-force baseline ({data['baseline_mean_s']:.3f} s mean stable duration) and "
+        f"its overgrip sweep. Learned policies act with the mean action of their "
+        f"`{data['checkpoint']}` (chosen on the validation split). Intervals are paired "
+        "bootstrap 95% intervals over episodes.",
+        "",
+        "## Controllers against the baseline (seeds pooled: each episode averaged over seeds)",
+        "",
+        "| controller | seeds | mean stable duration (s) | change (%) [95% CI] | improved | "
+        "Pearson r (p) | mean grip force (N) | Pareto margin (%) | validation score |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, c in data["experiments"].items():
+        title = plan.experiments[name].title if name in plan.experiments else name
+        score = data["validation_scores"].get(name)
+        lines.append(
+            f"| {title} | {c['n_seeds']} | {c['policy_mean_s']:.3f} | "
+            f"{_pct(c['mean_change_pct'])} [{_pct(c['ci95_pct'][0])}, {_pct(c['ci95_pct'][1])}] | "
+            f"{c['fraction_improved']:.0%} | {c['pearson_r']:.2f} ({c['pearson_p']:.2g}) | "
+            f"{c['policy_mean_grip_force_N']:.2f} | {_pct(c.get('pareto_margin_pct'))} | "
+            f"{_pct(score)} |"
+        )
+    lines += [
+        "",
+        "## Paired comparisons (seeds pooled)",
+        "",
+        "| comparison | a | b | a (s) | b (s) | difference (%) [95% CI] | a longer | b longer | "
+        "Wilcoxon p |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, c in data["comparisons"].items():
+        lines.append(
+            f"| {name} | {c['a']} | {c['b']} | {c['a_mean_s']:.3f} | {c['b_mean_s']:.3f} | "
+            f"{_pct(c['difference_pct'])} [{_pct(c['ci95_pct'][0])}, {_pct(c['ci95_pct'][1])}] | "
+            f"{c['fraction_a_longer']:.0%} | {c['fraction_b_longer']:.0%} | {c['wilcoxon_p']:.2g} |"
+        )
+    lines += [
+        "",
+        "## Each run",
+        "",
+        "| run | env steps | chosen batch | change (%) [95% CI] | mean grip force (N) | "
+        "Pareto margin (%) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, c in data["runs"].items():
+        steps = data["steps"].get(name, {})
+        lines.append(
+            f"| {name} | {steps.get('env_steps', '')} | {steps.get('best_batch', '')} | "
+            f"{_pct(c['mean_change_pct'])} [{_pct(c['ci95_pct'][0])}, {_pct(c['ci95_pct'][1])}] | "
+            f"{c['policy_mean_grip_force_N']:.2f} | {_pct(c.get('pareto_margin_pct'))} |"
+        )
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,171 @@
+"""Experiment plans: the file's checks, the suite's own plan, paired comparisons, a tiny plan."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from grab_suite import cli
+from grab_suite.plans import (
+    REFLEX,
+    paired_comparison,
+    plan_status,
+    read_plan,
+    run_plan,
+    train_command,
+)
+
+ROOT = Path(__file__).parents[1]
+
+TINY = """
+title = "tiny"
+runs_dir = "runs"
+seeds = [0]
+
+[validation]
+every = 1
+episodes = 3
+
+[experiments.slip]
+config = "quick"
+task = "stabilize_constant"
+batches = BATCHES
+set = { batch_size = 64, num_envs = 2, num_minibatches = 2 }
+
+[experiments.noslip]
+config = "quick"
+task = "stabilize_constant_noslip"
+batches = BATCHES
+set = { batch_size = 64, num_envs = 2, num_minibatches = 2 }
+
+[[comparisons]]
+name = "slip inputs"
+a = "slip"
+b = "noslip"
+"""
+
+
+def _write(tmp_path, text, name="plan.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    "edit, key",
+    [
+        (lambda t: t.replace('title = "tiny"', 'titel = "tiny"'), "titel"),
+        (lambda t: t.replace('runs_dir = "runs"', 'runs_dir = "../elsewhere"'), "runs_dir"),
+        (lambda t: t.replace("seeds = [0]", "seeds = [0, 0]"), "seeds"),
+        (lambda t: t.replace("seeds = [0]", 'seeds = ["0"]'), "seeds"),
+        (lambda t: t.replace("every = 1", "every = -1"), "validation"),
+        (lambda t: t.replace('config = "quick"', 'config = "fast"', 1), "experiments.slip"),
+        (lambda t: t.replace('task = "stabilize_constant"\n', 'tusk = "x"\n', 1), "tusk"),
+        (lambda t: t.replace("batches = 2", "batches = 0", 1), "experiments.slip.batches"),
+        (lambda t: t.replace("batch_size = 64", "seed = 3", 1), "experiments.slip.set"),
+        (lambda t: t.replace("batch_size = 64", "batch_sise = 64", 1), "batch_sise"),
+        (lambda t: t.replace('b = "noslip"', 'b = "nothing"'), "comparisons[0].b"),
+        (lambda t: t.replace('a = "slip"', f'a = "{REFLEX}"'), "comparisons[0].a"),
+        (lambda t: t.replace("[validation]", "[validation"), "not valid TOML"),
+    ],
+)
+def test_a_bad_plan_is_refused_naming_the_file_and_key(tmp_path, edit, key):
+    path = _write(tmp_path, edit(TINY.replace("BATCHES", "2")))
+    with pytest.raises(ValueError, match=str(path)) as error:
+        read_plan(path)
+    assert key in str(error.value)
+
+
+def test_the_suites_learning_plan():
+    plan = read_plan(ROOT / "experiments" / "learning.toml")
+    assert plan.seeds == (0, 1, 2)
+    assert set(plan.experiments) == {"slip", "noslip", "reflex", "thesis"}
+    slip, noslip = plan.experiments["slip"], plan.experiments["noslip"]
+    for name in ("slip", "noslip", "reflex"):
+        assert plan.experiments[name].steps >= 1_000_000, name
+    # (a) and (b) differ in the slip inputs alone.
+    assert slip.overrides == noslip.overrides and slip.batches == noslip.batches
+    assert noslip.spec.task == f"{slip.spec.task}_noslip"
+    assert {f: getattr(slip.spec, f) for f in ("action_space", "config", "slip_prediction")} == {
+        f: getattr(noslip.spec, f) for f in ("action_space", "config", "slip_prediction")
+    }
+    assert plan.experiments["reflex"].spec.action_space == "reflex_grip"
+    assert plan.experiments["thesis"].spec.config == "thesis"
+    assert plan.experiments["thesis"].overrides.keys() <= {"checkpoint_every"}  # as published
+    pairs = {(c.a, c.b) for c in plan.comparisons}
+    assert ("slip", "noslip") in pairs and ("reflex", REFLEX) in pairs
+    assert plan.runs_dir == ROOT / "experiments" / "runs" / "learning"
+    # Every run trains on the train split and is scored on validation.
+    assert all(e.spec.split == "train" for e in plan.experiments.values())
+    command = train_command(plan, "slip", 1)
+    assert command[command.index("--seed") + 1] == "1"
+    assert command[command.index("--eval-every") + 1] == str(plan.validation.every)
+
+
+def test_paired_comparison_by_hand():
+    a = {"e1": [1.0, 3.0], "e2": [2.0, 2.0], "e3": [0.5, 0.5], "only_a": [9.0]}
+    b = {"e1": [1.0], "e2": [1.0], "e3": [1.0], "only_b": [9.0]}
+    out = paired_comparison(a, b)
+    # Seeds averaged per episode: a = (2, 2, 0.5), b = (1, 1, 1) on the common episodes.
+    assert out["n_episodes"] == 3
+    assert out["a_mean_s"] == pytest.approx(1.5) and out["b_mean_s"] == pytest.approx(1.0)
+    assert out["difference_s"] == pytest.approx(0.5)
+    assert out["difference_pct"] == pytest.approx(50.0)
+    assert out["fraction_a_longer"] == pytest.approx(2 / 3)
+    assert out["fraction_b_longer"] == pytest.approx(1 / 3)
+    low, high = out["ci95_pct"]
+    assert low <= 50.0 <= high
+    # The interval is over resampled episodes: its ends are %s of resamples of them.
+    x = np.array([2.0, 2.0, 0.5])  # b is 1 everywhere: a resample's change is mean(x) - 1
+    ends = [100 * (x[[i, i, i]].mean() - 1) for i in range(3)]
+    assert min(ends) - 1e-9 <= low and high <= max(ends) + 1e-9
+    same = paired_comparison(b, b)
+    assert same["difference_pct"] == 0.0 and same["wilcoxon_p"] == 1.0
+    with pytest.raises(ValueError, match="two common episodes"):
+        paired_comparison({"e1": [1.0]}, {"e1": [1.0], "e2": [1.0]})
+
+
+@pytest.mark.slow
+def test_a_tiny_plan_trains_resumes_and_evaluates(tmp_path, capsys):
+    path = _write(tmp_path, TINY.replace("BATCHES", "1"))
+    plan = read_plan(path)
+    statuses = run_plan(plan, parallel=2, progress=False)
+    assert [(s.experiment, s.batches_done) for s in statuses] == [("slip", 1), ("noslip", 1)]
+    # A longer plan continues each run from its checkpoint instead of starting again.
+    path.write_text(TINY.replace("BATCHES", "2"))
+    plan = read_plan(path)
+    assert "--resume" in train_command(plan, "slip", 0)
+    statuses = run_plan(plan, parallel=2, progress=False)
+    assert all(s.finished and s.batches_done == 2 for s in statuses)
+    assert all(s.best_batch is not None for s in statuses)
+    log = (plan.run_dir("slip", 0) / "train.log").read_text()
+    assert log.count("run: ") == 2  # two invocations, the second a resume
+    assert cli.main(["plan", "status", str(path)]) == 0
+    assert "| slip/seed0 | 2/2 |" in capsys.readouterr().out
+    assert cli.main(["plan", "curves", str(path), "--out", str(tmp_path / "figures")]) == 0
+    assert (tmp_path / "figures" / "curves_slip.png").stat().st_size > 0
+
+    out = tmp_path / "report"
+    args = ["plan", "evaluate", str(path), "--out", str(out), "--workers", "1"]
+    assert cli.main([*args, "--max-episodes", "3"]) == 0
+    printed = capsys.readouterr().out
+    assert "Paired comparisons" in printed
+    data = json.loads((out / "validation" / "plan_evaluation.json").read_text())
+    assert data["split"] == "validation" and data["n_episodes"] == 3
+    assert set(data["runs"]) == {"slip/seed0", "noslip/seed0", REFLEX}
+    # The paired comparison is the one of the per-episode durations it reports.
+    episodes = data["episodes"]
+    again = paired_comparison(
+        {i: [d] for i, d in episodes["slip/seed0"].items()},
+        {i: [d] for i, d in episodes["noslip/seed0"].items()},
+    )
+    assert data["comparisons"]["slip inputs"]["difference_pct"] == pytest.approx(
+        again["difference_pct"], rel=1e-12
+    )
+    # The best experiment is chosen on the runs' validation scores, never on the split.
+    scores = {s.experiment: s.best_score for s in plan_status(plan)}
+    assert data["best_experiment"] == max(scores, key=scores.get)
+    # A run without the asked-for checkpoint is named.
+    assert cli.main([*args, "--checkpoint", "ckpt_00099.pt"]) == 2
+    assert "ckpt_00099.pt" in capsys.readouterr().err
