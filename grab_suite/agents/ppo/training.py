@@ -292,26 +292,17 @@ def read_metrics(path: str | os.PathLike[str]) -> list[dict[str, float]]:
     return rows
 
 
-def _best_score(rows: Sequence[Mapping[str, Any]]) -> float:
+def _scores(rows: Sequence[Mapping[str, Any]]) -> list[float]:
+    """The `SCORE_COLUMN` values of the rows that have one, in row order."""
     scores = []
     for row in rows:
-        try:
-            scores.append(float(row.get(SCORE_COLUMN) or "nan"))
-        except ValueError:
-            continue
-    scores = [score for score in scores if not math.isnan(score)]
-    return max(scores) if scores else -math.inf
-
-
-def _last_score(rows: Sequence[Mapping[str, Any]]) -> float:
-    for row in reversed(rows):
         try:
             score = float(row.get(SCORE_COLUMN) or "nan")
         except ValueError:
             continue
         if not math.isnan(score):
-            return score
-    return math.nan
+            scores.append(score)
+    return scores
 
 
 def _csv_bytes(rows: Sequence[dict[str, Any]], columns: Sequence[str] = CSV_COLUMNS) -> bytes:
@@ -401,7 +392,7 @@ def train(
         raise ValueError(f"the evaluator's every must be >= 1, got {evaluator.every}")
     fileio.write_bytes(metrics_path, _csv_bytes(rows, columns))
     writer = SummaryWriter(str(out_dir / "tensorboard"), purge_step=start + 1 if start else None)
-    best = _best_score(rows)
+    best = max(_scores(rows), default=-math.inf)
 
     def state_now() -> dict[str, Any]:
         return {
@@ -438,7 +429,7 @@ def train(
         desc="PPO",
         unit="batch",
     )
-    last_score = _last_score(rows)
+    last_score = (_scores(rows) or [math.nan])[-1]
     threads = torch.get_num_threads()
     if torch_threads is not None:
         torch.set_num_threads(torch_threads)
