@@ -52,6 +52,7 @@ __all__ = [
     "domain_episodes",
     "evaluate_controllers",
     "format_pct",
+    "paired_pct_interval",
     "pareto_curve",
     "pareto_margin",
     "run_actor",
@@ -149,6 +150,29 @@ def pareto_curve(sweep: Mapping[float, Sequence[Any]]) -> tuple[np.ndarray, np.n
     return force, duration
 
 
+def _pct_change(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+    return 100.0 * (x.mean(axis=axis) - y.mean(axis=axis)) / y.mean(axis=axis)
+
+
+def paired_pct_interval(x: np.ndarray, y: np.ndarray, *, seed: int = 0) -> tuple[float, float]:
+    """Bootstrap 95% interval of 100 (mean x - mean y) / mean y, episodes resampled in pairs.
+
+    ``x[i]`` and ``y[i]`` belong to one episode (scipy's percentile bootstrap,
+    ``_BOOTSTRAP_RESAMPLES`` resamples, seeded).
+    """
+    ci = stats.bootstrap(
+        (np.asarray(x, dtype=float), np.asarray(y, dtype=float)),
+        _pct_change,
+        paired=True,
+        vectorized=True,
+        n_resamples=_BOOTSTRAP_RESAMPLES,
+        confidence_level=0.95,
+        method="percentile",
+        rng=np.random.default_rng(seed),
+    ).confidence_interval
+    return float(ci.low), float(ci.high)
+
+
 def compare(
     policy: Sequence[EpisodeResult],
     baseline: Sequence[Any],
@@ -178,19 +202,7 @@ def compare(
     b = np.array([by_id[r.episode_id].stable_duration_s for r in policy])
     change = p - b
 
-    def pct(pi: np.ndarray, bi: np.ndarray, axis: int = -1) -> np.ndarray:
-        return 100.0 * (pi.mean(axis=axis) - bi.mean(axis=axis)) / bi.mean(axis=axis)
-
-    ci = stats.bootstrap(
-        (p, b),
-        pct,
-        paired=True,
-        vectorized=True,
-        n_resamples=_BOOTSTRAP_RESAMPLES,
-        confidence_level=0.95,
-        method="percentile",
-        rng=np.random.default_rng(seed),
-    ).confidence_interval
+    ci = paired_pct_interval(p, b, seed=seed)
     if np.ptp(change) > 0 and np.ptp(b) > 0:
         pearson = stats.pearsonr(change, b)
         r, r_p = float(pearson.statistic), float(pearson.pvalue)
@@ -202,8 +214,8 @@ def compare(
         "baseline_mean_s": float(b.mean()),
         "policy_mean_s": float(p.mean()),
         "mean_change_s": float(change.mean()),
-        "mean_change_pct": float(pct(p, b)),
-        "ci95_pct": [float(ci.low), float(ci.high)],
+        "mean_change_pct": float(_pct_change(p, b)),
+        "ci95_pct": list(ci),
         "fraction_improved": float(np.mean(change > 0)),
         "fraction_worse": float(np.mean(change < 0)),
         "pearson_r": r,
@@ -332,8 +344,8 @@ def evaluate_controllers(
 
 
 def format_pct(value: float | None) -> str:
-    """A signed percentage with one decimal (``+40.0``), or ``n/a`` for None (no margin)."""
-    return "n/a" if value is None else f"{value:+.1f}"
+    """A signed percentage with one decimal (``+40.0``), or ``n/a`` for None or NaN (no margin)."""
+    return "n/a" if value is None or value != value else f"{value:+.1f}"
 
 
 def _fmt(value: Any, digits: int = 3) -> str:

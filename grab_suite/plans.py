@@ -72,7 +72,6 @@ _SPEC_KEYS = ("config", "domain", "task", "action_space", "action_mode", "slip_h
 _SPEC_KEYS += ("slip_prediction",)
 _EXPERIMENT_KEYS = ("title", "batches", "set", *_SPEC_KEYS)
 _PLAN_KEYS = ("runs_dir", "seeds", "validation", "experiments", "comparisons", "title")
-_BOOTSTRAP_RESAMPLES = 10_000
 REFLEX = "slip reflex"  # the non-learned controller every plan is compared with
 
 
@@ -414,19 +413,9 @@ def paired_comparison(
     x = np.array([np.mean(a[i]) for i in ids])
     y = np.array([np.mean(b[i]) for i in ids])
 
-    def pct(xi: np.ndarray, yi: np.ndarray, axis: int = -1) -> np.ndarray:
-        return 100.0 * (xi.mean(axis=axis) - yi.mean(axis=axis)) / yi.mean(axis=axis)
+    from grab_suite.evaluation import paired_pct_interval
 
-    ci = stats.bootstrap(
-        (x, y),
-        pct,
-        paired=True,
-        vectorized=True,
-        n_resamples=_BOOTSTRAP_RESAMPLES,
-        confidence_level=0.95,
-        method="percentile",
-        rng=np.random.default_rng(seed),
-    ).confidence_interval
+    low, high = paired_pct_interval(x, y, seed=seed)
     difference = x - y
     wilcoxon = stats.wilcoxon(x, y).pvalue if np.any(difference != 0) else 1.0
     return {
@@ -434,8 +423,8 @@ def paired_comparison(
         "a_mean_s": float(x.mean()),
         "b_mean_s": float(y.mean()),
         "difference_s": float(difference.mean()),
-        "difference_pct": float(pct(x, y)),
-        "ci95_pct": [float(ci.low), float(ci.high)],
+        "difference_pct": float(100.0 * (x.mean() - y.mean()) / y.mean()),
+        "ci95_pct": [low, high],
         "fraction_a_longer": float(np.mean(difference > 0)),
         "fraction_b_longer": float(np.mean(difference < 0)),
         "wilcoxon_p": float(wilcoxon),
@@ -575,15 +564,16 @@ def _pooled(
     return out
 
 
-def _pct(value: float | None) -> str:
-    return (
-        "n/a"
-        if value is None or (isinstance(value, float) and math.isnan(value))
-        else f"{value:+.1f}"
-    )
+def _with_interval(value: float, interval: Sequence[float]) -> str:
+    """``+12.3 [-1.0, +25.0]``."""
+    from grab_suite.evaluation import format_pct
+
+    return f"{format_pct(value)} [{format_pct(interval[0])}, {format_pct(interval[1])}]"
 
 
 def _report(plan: Plan, data: Mapping[str, Any]) -> str:
+    from grab_suite.evaluation import format_pct
+
     lines = [
         f"# {plan.title}: {data['split']} split",
         "",
@@ -604,10 +594,10 @@ def _report(plan: Plan, data: Mapping[str, Any]) -> str:
         score = data["validation_scores"].get(name)
         lines.append(
             f"| {title} | {c['n_seeds']} | {c['policy_mean_s']:.3f} | "
-            f"{_pct(c['mean_change_pct'])} [{_pct(c['ci95_pct'][0])}, {_pct(c['ci95_pct'][1])}] | "
+            f"{_with_interval(c['mean_change_pct'], c['ci95_pct'])} | "
             f"{c['fraction_improved']:.0%} | {c['pearson_r']:.2f} ({c['pearson_p']:.2g}) | "
-            f"{c['policy_mean_grip_force_N']:.2f} | {_pct(c.get('pareto_margin_pct'))} | "
-            f"{_pct(score)} |"
+            f"{c['policy_mean_grip_force_N']:.2f} | {format_pct(c.get('pareto_margin_pct'))} | "
+            f"{format_pct(score)} |"
         )
     lines += [
         "",
@@ -620,7 +610,7 @@ def _report(plan: Plan, data: Mapping[str, Any]) -> str:
     for name, c in data["comparisons"].items():
         lines.append(
             f"| {name} | {c['a']} | {c['b']} | {c['a_mean_s']:.3f} | {c['b_mean_s']:.3f} | "
-            f"{_pct(c['difference_pct'])} [{_pct(c['ci95_pct'][0])}, {_pct(c['ci95_pct'][1])}] | "
+            f"{_with_interval(c['difference_pct'], c['ci95_pct'])} | "
             f"{c['fraction_a_longer']:.0%} | {c['fraction_b_longer']:.0%} | {c['wilcoxon_p']:.2g} |"
         )
     lines += [
@@ -635,7 +625,7 @@ def _report(plan: Plan, data: Mapping[str, Any]) -> str:
         steps = data["steps"].get(name, {})
         lines.append(
             f"| {name} | {steps.get('env_steps', '')} | {steps.get('best_batch', '')} | "
-            f"{_pct(c['mean_change_pct'])} [{_pct(c['ci95_pct'][0])}, {_pct(c['ci95_pct'][1])}] | "
-            f"{c['policy_mean_grip_force_N']:.2f} | {_pct(c.get('pareto_margin_pct'))} |"
+            f"{_with_interval(c['mean_change_pct'], c['ci95_pct'])} | "
+            f"{c['policy_mean_grip_force_N']:.2f} | {format_pct(c.get('pareto_margin_pct'))} |"
         )
     return "\n".join(lines) + "\n"
