@@ -659,6 +659,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         resume=args.resume is not None,
         seed=seed,
         validation=_validation_settings(args, args.resume),
+        reference_from=args.eval_reference,
         **overrides,
     )
     print(f"run: {path}")
@@ -989,6 +990,13 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         metavar="N",
         help="validation episodes scored on, stratified by object (default 48)",
+    )
+    p.add_argument(
+        "--eval-reference",
+        default=None,
+        metavar="RUN",
+        help="reuse RUN's baseline and sweep on the same validation episodes instead of "
+        "replaying them (minutes)",
     )
     p.add_argument(
         "--eval-score",

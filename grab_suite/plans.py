@@ -276,6 +276,12 @@ def train_command(plan: Plan, experiment: str, seed: int) -> list[str]:
     validation = plan.validation
     command += ["--eval-every", str(validation.every), "--eval-episodes", str(validation.episodes)]
     command += ["--eval-score", validation.score]
+    # The baseline and sweep on the validation episodes are the same for every run.
+    for name, other in plan.runs():
+        shared = plan.run_dir(name, other)
+        if (shared / "validation.json").exists() and validation.every > 0:
+            command += ["--eval-reference", str(shared)]
+            break
     for key, value in entry.overrides.items():
         command += ["--set", f"{key}={_json(value)}"]
     return command

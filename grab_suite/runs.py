@@ -77,10 +77,10 @@ __all__ = [
 ACTION_SPACES = ("grip", "reflex_grip", "joint")
 _RUN_FILE = "run.json"
 _VALIDATION_FILE = "validation.json"
-# What best.pt is chosen by: the mean stable duration's % change over the
-# constant-force baseline, or the % margin over the constant-force Pareto
-# curve at the policy's grip force (grab_suite.evaluation.compare).
-VALIDATION_SCORES = {"duration": "mean_change_pct", "pareto_margin": "pareto_margin_pct"}
+# What best.pt is chosen by (the column val_score copies): the mean stable
+# duration's % change over the constant-force baseline, or the % margin over
+# the constant-force Pareto curve at the policy's grip force (evaluation.compare).
+VALIDATION_SCORES = {"duration": "val_change_pct", "pareto_margin": "val_pareto_margin_pct"}
 _EVAL_STREAM = 7  # derive_seed stream of evaluation actors
 
 
@@ -370,8 +370,7 @@ class ValidationEvaluator:
             "val_mean_grip_force_N": comparison["policy_mean_grip_force_N"],
             "val_pareto_margin_pct": math.nan if margin is None else float(margin),
         }
-        key = {"duration": "val_change_pct", "pareto_margin": "val_pareto_margin_pct"}
-        values["val_score"] = values[key[self.settings.score]]
+        values["val_score"] = values[VALIDATION_SCORES[self.settings.score]]
         return values
 
 
@@ -379,6 +378,20 @@ def read_validation_settings(run: str | os.PathLike[str]) -> ValidationSettings 
     """The `ValidationSettings` a run is scored with (None: it has no ``validation.json``)."""
     previous = _read_validation(Path(run))
     return None if previous is None else previous["settings"]
+
+
+def _shared_reference(run: Path, spec: RunSpec, settings: ValidationSettings) -> Reference:
+    """Another run's validation reference, if it was replayed on this run's episodes."""
+    other = _read_validation(run)
+    if other is None or other["reference"] is None:
+        raise FileNotFoundError(f"{run / _VALIDATION_FILE}: no validation reference to reuse")
+    ids = [episode.id for episode in validation_episodes(spec.domain, settings.episodes)]
+    if other["episode_ids"] != ids:
+        raise ValueError(
+            f"{run / _VALIDATION_FILE}: scored on other validation episodes than this run "
+            f"({len(other['episode_ids'])} against {len(ids)}); its reference cannot be reused"
+        )
+    return other["reference"]
 
 
 def _read_validation(out: Path) -> dict[str, Any] | None:
@@ -446,6 +459,7 @@ def train_run(
     progress: bool = True,
     seed: int | None = None,
     validation: ValidationSettings | None = None,
+    reference_from: str | os.PathLike[str] | None = None,
     **config_overrides: Any,
 ) -> Path:
     """Trains PPO on a run's task; returns the run directory.
@@ -472,6 +486,9 @@ def train_run(
         (`ValidationSettings`; ``every=0``: not at all). Default: a resumed
         run's own settings (none for a run without ``validation.json``), else
         ``ValidationSettings()``.
+      reference_from: Another run scored on the same validation episodes, whose
+        baseline and sweep (a function of the episodes alone) this run reuses
+        instead of replaying them again.
       config_overrides: More ``PPOConfig`` fields.
 
     Raises:
@@ -510,12 +527,11 @@ def train_run(
         validation = ValidationSettings(every=0) if existing else ValidationSettings()
     evaluator = None
     if validation.every > 0:
+        reference = None if previous is None else previous["reference"]
+        if reference is None and reference_from is not None:
+            reference = _shared_reference(Path(reference_from), spec, validation)
         evaluator = ValidationEvaluator(
-            spec,
-            validation,
-            seed=config.seed,
-            workers=workers,
-            reference=None if previous is None else previous["reference"],
+            spec, validation, seed=config.seed, workers=workers, reference=reference
         )
         if previous is not None and evaluator.episode_ids != previous["episode_ids"]:
             raise ValueError(

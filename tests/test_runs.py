@@ -224,6 +224,16 @@ def test_validation_during_training_scores_keeps_the_best_and_resumes(tmp_path):
     events.Reload()
     steps = [e.step for e in events.Scalars("validation/val_score")]
     assert steps == [0, 1, 2]
+    # Another run on the same episodes can reuse the baseline and sweep, not replay them.
+    shared = ["--out", str(tmp_path / "shared"), "--batches", "2"]
+    reuse = ["--eval-reference", str(tmp_path / "full")]
+    assert cli.main(["train", *args, *scored, *shared, *reuse]) == 0
+    again = json.loads((tmp_path / "shared/validation.json").read_text())
+    assert again["reference"] == description["reference"]
+    assert [r["val_score"] for r in read_metrics(tmp_path / "shared/metrics.csv")] == scores
+    other = ["--out", str(tmp_path / "other"), "--eval-every", "1", "--eval-episodes", "4"]
+    assert cli.main(["train", *args, *other, *reuse]) == 2
+    assert not (tmp_path / "other").exists()
     # A resume with other validation settings is refused, and writes nothing.
     before = (tmp_path / "half/validation.json").read_bytes()
     assert cli.main(["train", "--resume", str(tmp_path / "half"), "--eval-every", "2"]) == 2
