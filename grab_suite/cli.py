@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import json
 import logging
 import os
 import sys
@@ -573,9 +574,6 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 def _config_item(text: str) -> tuple[str, object]:
     """An argparse ``type`` for ``--set KEY=VALUE``: a PPOConfig field and a value of its type."""
-    import dataclasses
-    import json
-
     from grab_suite.agents.ppo.config import PPOConfig
 
     key, sep, raw = text.partition("=")
@@ -1058,8 +1056,15 @@ def _parser() -> argparse.ArgumentParser:
         help="an experiment plan (experiments/learning.toml): train its runs over seeds, show "
         "their status and validation curves, evaluate their best checkpoints",
     )
-    p.add_argument("action", choices=("run", "status", "curves", "evaluate"))
+    p.add_argument("action", choices=("run", "status", "curves", "evaluate", "ship"))
     p.add_argument("plan", help="the plan's TOML file")
+    p.add_argument(
+        "--to",
+        default=None,
+        metavar="DIR",
+        help="ship: export the run chosen on validation here, with its test figures "
+        "(grab_suite/pretrained to replace the shipped policy)",
+    )
     p.add_argument("--parallel", type=_positive, default=2, help="runs trained at once (run)")
     p.add_argument(
         "--experiment", action="append", default=None, help="only this experiment (repeatable)"
@@ -1091,10 +1096,18 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         plot_plan_curves,
         read_plan,
         run_plan,
+        ship_best,
     )
 
     plan = read_plan(args.plan)
     out = args.out if args.out is not None else os.fspath(plan.runs_dir / "report")
+    if args.action == "ship":
+        if args.to is None:
+            raise ValueError("plan ship needs --to DIR")
+        dest = ship_best(plan, os.path.join(out, "test", "plan_evaluation.json"), args.to)
+        shipped = dest / "shipped_evaluation.json"
+        print(f"shipped: {dest} ({json.loads(shipped.read_text())['selection']})")
+        return 0
     if args.action == "run":
         statuses = run_plan(
             plan, parallel=args.parallel, experiments=args.experiment, seeds=args.seed

@@ -37,6 +37,7 @@ tables only: nothing here chooses on it.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import subprocess
@@ -60,12 +61,14 @@ __all__ = [
     "Plan",
     "PlannedExperiment",
     "RunStatus",
+    "best_run",
     "evaluate_plan",
     "paired_comparison",
     "plan_status",
     "plot_plan_curves",
     "read_plan",
     "run_plan",
+    "ship_best",
 ]
 
 _SPEC_KEYS = ("config", "domain", "task", "action_space", "action_mode", "slip_horizon")
@@ -73,6 +76,7 @@ _SPEC_KEYS += ("slip_prediction",)
 _EXPERIMENT_KEYS = ("title", "batches", "set", *_SPEC_KEYS)
 _PLAN_KEYS = ("runs_dir", "seeds", "validation", "experiments", "comparisons", "title")
 REFLEX = "slip reflex"  # the non-learned controller every plan is compared with
+BEST_CHECKPOINT = "best.pt"  # what a run's validation chose (ppo.training.BEST)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -288,8 +292,6 @@ def train_command(plan: Plan, experiment: str, seed: int) -> list[str]:
 
 
 def _json(value: Any) -> str:
-    import json
-
     return json.dumps(value)
 
 
@@ -442,7 +444,7 @@ def evaluate_plan(
     out: str | os.PathLike[str],
     *,
     split: str = "test",
-    checkpoint: str = "best.pt",
+    checkpoint: str = BEST_CHECKPOINT,
     workers: int = 1,
     max_episodes: int | None = None,
     progress: bool = True,
@@ -496,10 +498,7 @@ def evaluate_plan(
         ]
         results = [r for n in names for r in evaluation["results"][n]]
         pooled[experiment] = _pooled(results, evaluation["baseline"], evaluation["sweep"])
-    validation_scores = {
-        name: float(np.mean([s.best_score for s in statuses if s.experiment == name]))
-        for name in plan.experiments
-    }
+    validation_scores = _validation_means(plan, statuses)
     best = max(validation_scores, key=validation_scores.get)
     comparisons = {
         c.name: {"a": c.a, "b": c.b, **paired_comparison(durations[c.a], durations[c.b])}
@@ -532,11 +531,90 @@ def evaluate_plan(
             name: {r.episode_id: r.stable_duration_s for r in results}
             for name, results in evaluation["results"].items()
         },
+        "baseline_episodes": {r.episode_id: r.stable_duration_s for r in evaluation["baseline"]},
     }
     out = Path(out)
     fileio.write_json(out / "plan_evaluation.json", data)
     fileio.write_text(out / "report.md", _report(plan, data))
     return data
+
+
+def _validation_means(plan: Plan, statuses: Sequence[RunStatus]) -> dict[str, float]:
+    """Each experiment's mean over its seeds of their best validation scores."""
+    return {
+        name: float(np.mean([s.best_score for s in statuses if s.experiment == name]))
+        for name in plan.experiments
+    }
+
+
+def best_run(plan: Plan) -> RunStatus:
+    """The run to ship, chosen on validation only.
+
+    The experiment with the highest mean validation score of its seeds'
+    ``best.pt``, then its seed with the highest score.
+    """
+    statuses = plan_status(plan)
+    unscored = [f"{s.experiment}/seed{s.seed}" for s in statuses if s.best_batch is None]
+    if unscored:
+        raise ValueError(f"runs without a validation score: {', '.join(unscored)}")
+    means = _validation_means(plan, statuses)
+    best = max(means, key=means.get)
+    return max((s for s in statuses if s.experiment == best), key=lambda s: s.best_score)
+
+
+def ship_best(
+    plan: Plan,
+    evaluation: str | os.PathLike[str],
+    dest: str | os.PathLike[str],
+) -> Path:
+    """Exports the plan's `best_run` ``best.pt`` to ``dest`` with its test-split figures.
+
+    ``evaluation`` is the ``plan_evaluation.json`` of ``evaluate_plan(split="test")``
+    on the finished plan; its figures for the run become ``dest``'s
+    ``shipped_evaluation.json`` (with each episode's durations, so that
+    ``grab-suite evaluate --pretrained --split test`` can be checked against it).
+
+    Raises:
+      ValueError: a run is unfinished, or the evaluation is not of this plan's
+        test split or lacks the run.
+    """
+    from grab_suite.runs import export_policy
+
+    statuses = plan_status(plan)
+    unfinished = [f"{s.experiment}/seed{s.seed}" for s in statuses if not s.finished]
+    if unfinished:
+        raise ValueError(f"the plan's runs are not finished: {', '.join(unfinished)}")
+    path = Path(evaluation)
+    data = json.loads(path.read_text())
+    chosen = best_run(plan)
+    name = f"{chosen.experiment}/seed{chosen.seed}"
+    if data.get("split") != "test" or data.get("checkpoint") != BEST_CHECKPOINT:
+        raise ValueError(f"{path}: not an evaluation of the runs' {BEST_CHECKPOINT} on test")
+    if name not in data.get("runs", {}):
+        raise ValueError(f"{path}: has no figures for {name}")
+    entry = plan.experiments[chosen.experiment]
+    shipped = {
+        "split": "test",
+        "controller": "policy",
+        **data["runs"][name],
+        "selection": (
+            f"{BEST_CHECKPOINT} (batch {chosen.best_batch}) of {name} of the plan "
+            f"{plan.path.name} ({entry.title}): the experiment with the best mean validation "
+            f"score over its seeds, then its best seed (validation score "
+            f"{chosen.best_score:+.1f}); the test split was not used for the choice"
+        ),
+        "command": "grab-suite evaluate --pretrained --split test --out DIR",
+        "episode_durations_s": {
+            "policy": data["episodes"][name],
+            "baseline": data["baseline_episodes"],
+        },
+    }
+    return export_policy(
+        chosen.path,
+        dest,
+        checkpoint=chosen.path / "checkpoints" / BEST_CHECKPOINT,
+        evaluation=shipped,
+    )
 
 
 def _one_domain(plan: Plan) -> str:

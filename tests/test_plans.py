@@ -5,14 +5,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from grab_suite import cli
 from grab_suite.plans import (
     REFLEX,
+    best_run,
     paired_comparison,
     plan_status,
     read_plan,
     run_plan,
+    ship_best,
     train_command,
 )
 
@@ -166,6 +169,41 @@ def test_a_tiny_plan_trains_resumes_and_evaluates(tmp_path, capsys):
     # The best experiment is chosen on the runs' validation scores, never on the split.
     scores = {s.experiment: s.best_score for s in plan_status(plan)}
     assert data["best_experiment"] == max(scores, key=scores.get)
+    # Shipping takes the test split's evaluation, and only that.
+    ship = ["plan", "ship", str(path), "--out", str(out), "--to", str(tmp_path / "shipped")]
+    assert cli.main(ship) == 2  # no test-split evaluation yet
+    assert "test/plan_evaluation.json" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="not an evaluation of the runs' best.pt on test"):
+        ship_best(plan, out / "validation" / "plan_evaluation.json", tmp_path / "shipped")
+    assert not (tmp_path / "shipped").exists()
+    assert cli.main([*args, "--max-episodes", "3", "--split", "test"]) == 0
+    shipped_dir = tmp_path / "shipped"
+    assert cli.main(ship) == 0
+    chosen = best_run(plan)
+    assert f"{chosen.experiment}/seed0" in capsys.readouterr().out
+    shipped = json.loads((shipped_dir / "shipped_evaluation.json").read_text())
+    tested = json.loads((out / "test" / "plan_evaluation.json").read_text())
+    assert (
+        shipped["mean_change_pct"]
+        == tested["runs"][f"{chosen.experiment}/seed0"]["mean_change_pct"]
+    )
+    exported = torch.load(shipped_dir / "checkpoints/latest.pt", weights_only=True)
+    best = torch.load(chosen.path / "checkpoints/best.pt", weights_only=True)
+    for key, value in best["learner"]["networks"].items():
+        assert torch.equal(exported["learner"]["networks"][key], value), key
+    # The exported policy evaluates to its shipped headline.
+    again = tmp_path / "again"
+    evaluate = ["evaluate", "--run", str(shipped_dir), "--split", "test", "--out", str(again)]
+    assert (
+        cli.main([*evaluate, "--max-episodes", "3", "--no-train", "--no-reflex", "--workers", "1"])
+        == 0
+    )
+    replayed = json.loads((again / "evaluation.json").read_text())
+    assert replayed["mean_change_pct"] == shipped["mean_change_pct"]
+    assert {
+        r["episode_id"]: r["stable_duration_s"]
+        for r in replayed["splits"]["test"]["episodes"]["policy"]
+    } == shipped["episode_durations_s"]["policy"]
     # A run without the asked-for checkpoint is named.
     assert cli.main([*args, "--checkpoint", "ckpt_00099.pt"]) == 2
     assert "ckpt_00099.pt" in capsys.readouterr().err
