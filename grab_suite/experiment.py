@@ -110,8 +110,11 @@ def run_experiment(
             workers=workers,
             resume=True,
             progress=progress,
-            # Scored on validation episodes before and after (a few: a check, not a choice).
-            validation=ValidationSettings(
+            # Scored on validation episodes before and after (a few: a check, not a choice);
+            # a run already in the folder keeps its own settings.
+            validation=None
+            if os.path.exists(os.path.join(run, "validation.json"))
+            else ValidationSettings(
                 every=train_batches,
                 episodes=SHORT_RUN_VALIDATION_EPISODES
                 if max_episodes is None

@@ -71,8 +71,8 @@ __all__ = [
     "ship_best",
 ]
 
-_SPEC_KEYS = ("config", "domain", "task", "action_space", "action_mode", "slip_horizon")
-_SPEC_KEYS += ("slip_prediction",)
+# RunSpec fields a plan sets (the action mode follows from the config: RunSpec.for_config).
+_SPEC_KEYS = ("config", "domain", "task", "action_space", "slip_horizon", "slip_prediction")
 _EXPERIMENT_KEYS = ("title", "batches", "set", *_SPEC_KEYS)
 _PLAN_KEYS = ("runs_dir", "seeds", "validation", "experiments", "comparisons", "title")
 REFLEX = "slip reflex"  # the non-learned controller every plan is compared with
@@ -159,16 +159,27 @@ def read_plan(path: str | os.PathLike[str]) -> Plan:
         validation = ValidationSettings(**fields.get("validation", {}))
     except (TypeError, ValueError) as error:
         raise _fail(path, "validation", f"is invalid ({error})") from None
+    if validation.every < 1:
+        raise _fail(
+            path, "validation.every", "must be >= 1: a plan's runs are chosen on validation"
+        )
     raw = fields.get("experiments")
     if not isinstance(raw, dict) or not raw:
         raise _fail(path, "experiments", "must be a table of one or more experiments")
     experiments = {name: _experiment(path, name, entry) for name, entry in raw.items()}
+    domains = sorted({entry.spec.domain for entry in experiments.values()})
+    if len(domains) != 1:
+        raise _fail(path, "experiments", f"must share one domain to be compared, got {domains}")
     comparisons = []
     for i, entry in enumerate(fields.get("comparisons", [])):
         where = f"comparisons[{i}]"
         if not isinstance(entry, dict) or set(entry) != {"name", "a", "b"}:
             raise _fail(path, where, "must have exactly the keys name, a and b")
         for side in ("a", "b"):
+            if not isinstance(entry[side], str):
+                raise _fail(
+                    path, f"{where}.{side}", f"must name an experiment, got {entry[side]!r}"
+                )
             if entry[side] not in experiments and not (side == "b" and entry[side] == REFLEX):
                 raise _fail(
                     path,
@@ -206,11 +217,21 @@ def _experiment(path: Path, name: str, entry: Any) -> PlannedExperiment:
             path, f"{where}.set", "must be a table of PPOConfig fields but seed, num_batches"
         )
     spec_fields = {key: entry[key] for key in _SPEC_KEYS if key in entry}
+    for key, value in spec_fields.items():
+        kind = int if key == "slip_horizon" else str
+        if type(value) is not kind:
+            raise _fail(path, f"{where}.{key}", f"must be a {kind.__name__}, got {value!r}")
     try:
         spec = RunSpec.for_config(spec_fields.pop("config", RunSpec.config), **spec_fields)
         get_config(spec.config, **overrides)
     except (TypeError, ValueError) as error:
         raise _fail(path, where, f"is invalid ({error})") from None
+    from grab_suite import suite
+
+    if (spec.domain, spec.task) not in suite.ALL_TASKS:
+        raise _fail(
+            path, where, f"names no suite task {spec.domain}/{spec.task} (`grab-suite tasks`)"
+        )
     return PlannedExperiment(name, str(entry.get("title", name)), spec, batches, dict(overrides))
 
 
@@ -219,7 +240,12 @@ def _experiment(path: Path, name: str, entry: Any) -> PlannedExperiment:
 
 @dataclasses.dataclass(frozen=True)
 class RunStatus:
-    """How far one run of a plan is."""
+    """How far one run of a plan is.
+
+    ``batches_done`` is what ``metrics.csv`` records; a resume starts from
+    ``checkpointed``, the newest checkpoint on disk (checkpoints are not
+    committed, so in a fresh clone an unfinished run starts again from 0).
+    """
 
     experiment: str
     seed: int
@@ -229,6 +255,7 @@ class RunStatus:
     env_steps: int
     best_score: float
     best_batch: int | None
+    checkpointed: int = 0
 
     @property
     def finished(self) -> bool:
@@ -261,34 +288,64 @@ def plan_status(plan: Plan) -> list[RunStatus]:
                 env_steps=int(trained[-1]["env_steps"]) if trained else 0,
                 best_score=best["val_score"] if best else math.nan,
                 best_batch=int(best["batch"]) if best else None,
+                checkpointed=_newest_checkpoint(run),
             )
         )
     return out
 
 
+def _newest_checkpoint(run: Path) -> int:
+    numbers = [0]
+    for path in (run / "checkpoints").glob("ckpt_*.pt"):
+        try:
+            numbers.append(int(path.stem.removeprefix("ckpt_")))
+        except ValueError:
+            continue
+    return max(numbers)
+
+
 def train_command(plan: Plan, experiment: str, seed: int) -> list[str]:
-    """The ``grab-suite train`` command line of one run (``--resume`` if it has begun)."""
+    """The ``grab-suite train`` command line of one run (``--resume`` if it has begun).
+
+    A resume passes the plan's task, config and validation flags too, so that
+    ``grab-suite train`` refuses it if the plan was edited since the run began.
+    """
     entry = plan.experiments[experiment]
     run = plan.run_dir(experiment, seed)
+    spec, validation = entry.spec, plan.validation
     command = [sys.executable, "-m", "grab_suite.cli", "train", "--batches", str(entry.batches)]
     if (run / "run.json").exists() and (run / "config.json").exists():
-        return [*command, "--resume", str(run)]
-    spec = entry.spec
-    command += ["--out", str(run), "--seed", str(seed), "--config", spec.config]
+        command += ["--resume", str(run)]
+    else:
+        command += ["--out", str(run)]
+        shared = _shared_reference_run(plan, run)
+        if shared is not None:  # the baseline and sweep on the episodes, replayed once
+            command += ["--eval-reference", str(shared)]
+    command += ["--seed", str(seed), "--config", spec.config]
     command += ["--domain", spec.domain, "--task", spec.task, "--action-space", spec.action_space]
     command += ["--slip-horizon", str(spec.slip_horizon), "--slip-prediction", spec.slip_prediction]
-    validation = plan.validation
     command += ["--eval-every", str(validation.every), "--eval-episodes", str(validation.episodes)]
     command += ["--eval-score", validation.score]
-    # The baseline and sweep on the validation episodes are the same for every run.
-    for name, other in plan.runs():
-        shared = plan.run_dir(name, other)
-        if (shared / "validation.json").exists() and validation.every > 0:
-            command += ["--eval-reference", str(shared)]
-            break
     for key, value in entry.overrides.items():
         command += ["--set", f"{key}={_json(value)}"]
     return command
+
+
+def _shared_reference_run(plan: Plan, run: Path) -> Path | None:
+    """A run of the plan already scored on the plan's validation episodes, if any."""
+    for name, seed in plan.runs():
+        other = plan.run_dir(name, seed)
+        if other == run:
+            continue
+        try:
+            fields = json.loads((other / "validation.json").read_text())
+            settings = fields["settings"]
+            ready = fields.get("reference") is not None and fields.get("episode_ids")
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        if ready and settings.get("episodes") == plan.validation.episodes:
+            return other
+    return None
 
 
 def _json(value: Any) -> str:
@@ -400,6 +457,47 @@ def plot_plan_curves(plan: Plan, out: str | os.PathLike[str]) -> list[str]:
 # -- evaluation ----------------------------------------------------------------
 
 
+def _seed_matrix(
+    durations: Mapping[str, Sequence[float]], ids: Sequence[str], side: str
+) -> np.ndarray:
+    """``[episodes, seeds]`` durations; every episode must have each seed's."""
+    counts = {len(durations[i]) for i in ids}
+    if len(counts) != 1:
+        raise ValueError(f"{side}: episodes have different numbers of seeds ({sorted(counts)})")
+    return np.array([list(durations[i]) for i in ids], dtype=float)
+
+
+def _pct_of_means(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return 100.0 * (x.mean(axis=-1) - y.mean(axis=-1)) / y.mean(axis=-1)
+
+
+def seed_and_episode_interval(
+    a: np.ndarray, b: np.ndarray, *, seed: int = 0, resamples: int = 10_000
+) -> tuple[float, float]:
+    """95% interval of the % difference of means, resampling seeds and then episodes.
+
+    ``a`` and ``b`` are ``[episodes, seeds]`` durations of the same episodes.
+    Each resample draws each side's seeds with replacement (the training runs:
+    the upper level), then the episodes in pairs, and averages each episode
+    over the drawn seeds: the interval covers the spread between training
+    runs as well as between episodes (a two-level bootstrap, percentile
+    method). With one seed a side contributes its episodes only.
+    """
+    rng = np.random.default_rng(seed)
+    n_episodes = a.shape[0]
+    values = []
+    for start in range(0, resamples, 1000):
+        n = min(1000, resamples - start)
+        episodes = rng.integers(0, n_episodes, size=(n, n_episodes))[:, :, None]
+        seeds_a = rng.integers(0, a.shape[1], size=(n, a.shape[1]))[:, None, :]
+        seeds_b = rng.integers(0, b.shape[1], size=(n, b.shape[1]))[:, None, :]
+        x = a[episodes, seeds_a].mean(axis=-1)  # [n, episodes]
+        y = b[episodes, seeds_b].mean(axis=-1)
+        values.append(_pct_of_means(x, y))
+    low, high = np.percentile(np.concatenate(values), [2.5, 97.5])
+    return float(low), float(high)
+
+
 def paired_comparison(
     a: Mapping[str, Sequence[float]],
     b: Mapping[str, Sequence[float]],
@@ -408,31 +506,35 @@ def paired_comparison(
 ) -> dict[str, Any]:
     """``a`` against ``b`` over the episodes both hold, seeds pooled.
 
-    ``a`` and ``b`` map an episode id to the stable durations of its seeds
-    (one value for a non-learned controller). Each episode's durations are
-    averaged over seeds; the difference of the means is given in s and in %
-    of ``b``'s mean, with a paired bootstrap 95% interval over episodes
-    (scipy), the fraction of episodes where ``a`` is longer, and the
-    Wilcoxon signed-rank p-value.
+    ``a`` and ``b`` map an episode id to the stable durations of its seeds, in
+    seed order (one value for a non-learned controller). Each episode's
+    durations are averaged over seeds; the difference of the means is given in
+    s and in % of ``b``'s mean, with two 95% intervals: ``ci95_pct`` resamples
+    seeds and episodes (`seed_and_episode_interval`: the training method's
+    uncertainty), ``ci95_pct_given_seeds`` episodes only, in pairs (these
+    trained policies' uncertainty). Also: each of ``a``'s seeds alone against
+    ``b``'s seed mean, the fractions of episodes each side holds longer, and
+    the Wilcoxon signed-rank p-value of the seed means.
     """
+    from grab_suite.evaluation import paired_pct_interval
+
     ids = sorted(set(a) & set(b))
     if len(ids) < 2:
         raise ValueError("a paired comparison needs at least two common episodes")
-    x = np.array([np.mean(a[i]) for i in ids])
-    y = np.array([np.mean(b[i]) for i in ids])
-
-    from grab_suite.evaluation import paired_pct_interval
-
-    low, high = paired_pct_interval(x, y, seed=seed)
+    a_seeds, b_seeds = _seed_matrix(a, ids, "a"), _seed_matrix(b, ids, "b")
+    x, y = a_seeds.mean(axis=1), b_seeds.mean(axis=1)
     difference = x - y
     wilcoxon = stats.wilcoxon(x, y).pvalue if np.any(difference != 0) else 1.0
     return {
         "n_episodes": len(ids),
+        "n_seeds": [a_seeds.shape[1], b_seeds.shape[1]],
         "a_mean_s": float(x.mean()),
         "b_mean_s": float(y.mean()),
         "difference_s": float(difference.mean()),
-        "difference_pct": float(100.0 * (x.mean() - y.mean()) / y.mean()),
-        "ci95_pct": [low, high],
+        "difference_pct": float(_pct_of_means(x, y)),
+        "ci95_pct": list(seed_and_episode_interval(a_seeds, b_seeds, seed=seed)),
+        "ci95_pct_given_seeds": list(paired_pct_interval(x, y, seed=seed)),
+        "per_seed_difference_pct": [float(_pct_of_means(column, y)) for column in a_seeds.T],
         "fraction_a_longer": float(np.mean(difference > 0)),
         "fraction_b_longer": float(np.mean(difference < 0)),
         "wilcoxon_p": float(wilcoxon),
@@ -491,6 +593,7 @@ def evaluate_plan(
             durations.setdefault(experiment, {}).setdefault(r.episode_id, []).append(
                 r.stable_duration_s
             )
+    baseline = {r.episode_id: [r.stable_duration_s] for r in evaluation["baseline"]}
     pooled = {}
     for experiment in (*plan.experiments, REFLEX):
         names = [
@@ -498,8 +601,16 @@ def evaluate_plan(
         ]
         results = [r for n in names for r in evaluation["results"][n]]
         pooled[experiment] = _pooled(results, evaluation["baseline"], evaluation["sweep"])
+        # The change over the baseline with the spread between training runs in its interval.
+        against = paired_comparison(durations[experiment], baseline)
+        pooled[experiment]["ci95_pct_given_seeds"] = pooled[experiment]["ci95_pct"]
+        pooled[experiment]["ci95_pct"] = against["ci95_pct"]
+        pooled[experiment]["per_seed_change_pct"] = against["per_seed_difference_pct"]
     validation_scores = _validation_means(plan, statuses)
-    best = max(validation_scores, key=validation_scores.get)
+    scored = {name: v for name, v in validation_scores.items() if not math.isnan(v)}
+    if not scored:
+        raise ValueError("no experiment has a validation score to choose the best one by")
+    best = max(scored, key=scored.get)
     comparisons = {
         c.name: {"a": c.a, "b": c.b, **paired_comparison(durations[c.a], durations[c.b])}
         for c in plan.comparisons
@@ -511,8 +622,10 @@ def evaluate_plan(
     }
     data = {
         "plan": plan.title,
+        "plan_file": plan.path.name,
         "split": split,
         "checkpoint": checkpoint,
+        "max_episodes": max_episodes,
         "n_episodes": len(evaluation["baseline"]),
         "baseline_mean_s": float(np.mean([r.stable_duration_s for r in evaluation["baseline"]])),
         "runs": {
@@ -566,6 +679,8 @@ def ship_best(
     plan: Plan,
     evaluation: str | os.PathLike[str],
     dest: str | os.PathLike[str],
+    *,
+    partial_ok: bool = False,
 ) -> Path:
     """Exports the plan's `best_run` ``best.pt`` to ``dest`` with its test-split figures.
 
@@ -576,7 +691,8 @@ def ship_best(
 
     Raises:
       ValueError: a run is unfinished, or the evaluation is not of this plan's
-        test split or lacks the run.
+        ``best.pt`` on the whole test split (``partial_ok``: or a part of it),
+        lacks the run, or was made before the run's ``best.pt`` changed.
     """
     from grab_suite.runs import export_policy
 
@@ -585,13 +701,31 @@ def ship_best(
     if unfinished:
         raise ValueError(f"the plan's runs are not finished: {', '.join(unfinished)}")
     path = Path(evaluation)
-    data = json.loads(path.read_text())
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: not a plan evaluation (expected a JSON object)")
     chosen = best_run(plan)
     name = f"{chosen.experiment}/seed{chosen.seed}"
     if data.get("split") != "test" or data.get("checkpoint") != BEST_CHECKPOINT:
         raise ValueError(f"{path}: not an evaluation of the runs' {BEST_CHECKPOINT} on test")
-    if name not in data.get("runs", {}):
+    if data.get("plan_file") != plan.path.name:
+        raise ValueError(
+            f"{path}: an evaluation of {data.get('plan_file')!r}, not {plan.path.name}"
+        )
+    if data.get("max_episodes") is not None and not partial_ok:
+        raise ValueError(
+            f"{path}: evaluated on the first {data['max_episodes']} test episodes only; "
+            "evaluate the whole split to ship"
+        )
+    if name not in data.get("runs", {}) or name not in data.get("episodes", {}):
         raise ValueError(f"{path}: has no figures for {name}")
+    if data.get("steps", {}).get(name, {}).get("best_batch") != chosen.best_batch:
+        raise ValueError(
+            f"{path}: made when {name}'s {BEST_CHECKPOINT} was another batch's; evaluate again"
+        )
     entry = plan.experiments[chosen.experiment]
     shipped = {
         "split": "test",
@@ -644,6 +778,9 @@ def _pooled(
         for rs in by_id.values()
     ]
     out = compare(averaged, baseline, sweep)
+    # Of every seed's episodes, not of the first seed's.
+    out["policy_fraction_held_to_end"] = float(np.mean([r.held_to_end for r in results]))
+    out["physics_diverged"] = int(sum(r.physics_diverged for r in results))
     out["n_seeds"] = len(results) // max(len(by_id), 1)
     return out
 
@@ -661,11 +798,27 @@ def _report(plan: Plan, data: Mapping[str, Any]) -> str:
     lines = [
         f"# {plan.title}: {data['split']} split",
         "",
+        *(
+            [
+                "**The checkpoints and the best experiment were chosen on these episodes: "
+                "the figures are optimistic.** The test split's are the ones to report.",
+                "",
+            ]
+            if data["split"] == "validation"
+            else []
+        ),
+        *(
+            [f"**A quick evaluation on the first {data['max_episodes']} episodes.**", ""]
+            if data.get("max_episodes") is not None
+            else []
+        ),
         f"{data['n_episodes']} episodes; every controller replays the same ones as the "
         f"constant-force baseline ({data['baseline_mean_s']:.3f} s mean stable duration) and "
         f"its overgrip sweep. Learned policies act with the mean action of their "
-        f"`{data['checkpoint']}` (chosen on the validation split). Intervals are paired "
-        "bootstrap 95% intervals over episodes.",
+        f"`{data['checkpoint']}` (chosen on the validation split). Intervals of single runs "
+        "and of the reflex are paired bootstrap 95% intervals over episodes; those of pooled "
+        "experiments and of the paired comparisons resample the seeds too (the spread between "
+        "training runs), and the comparisons also give the interval given the seeds.",
         "",
         "## Controllers against the baseline (seeds pooled: each episode averaged over seeds)",
         "",

@@ -49,7 +49,7 @@ from grab_suite.agents.ppo import (
     load_policy,
     make_collector,
 )
-from grab_suite.agents.ppo.training import check_run_dir, read_config
+from grab_suite.agents.ppo.training import check_run_dir, read_config, resume_point
 from grab_suite.agents.ppo.training import train as ppo_train
 from grab_suite.observables import resolve_prediction
 from grab_suite.tasks import DEFAULT_SLIP_HORIZON
@@ -186,9 +186,9 @@ class ValidationSettings:
     score: str = "duration"
 
     def __post_init__(self) -> None:
-        if not isinstance(self.every, int) or self.every < 0:
+        if type(self.every) is not int or self.every < 0:
             raise ValueError(f"validation every must be an integer >= 0, got {self.every!r}")
-        if not isinstance(self.episodes, int) or self.episodes < 2:
+        if type(self.episodes) is not int or self.episodes < 2:
             raise ValueError(f"validation episodes must be an integer >= 2, got {self.episodes!r}")
         if self.score not in VALIDATION_SCORES:
             raise ValueError(
@@ -508,7 +508,19 @@ def train_run(
     if saved is not None:
         config = saved
     config = check_run_dir(out, config, num_batches=num_batches, resume=resume)
+    start = resume_point(out) if resume else 0
+    if start > config.num_batches:
+        raise ValueError(
+            f"{out}: its checkpoint is after {start} batches, past the target of "
+            f"{config.num_batches}; ask for at least {start}"
+        )
     previous = _read_validation(out) if resume else None
+    if resume and start > 0 and previous is None and spec.split == "train":
+        raise ValueError(
+            f"{out}: trained before the validation split was carved from the train split "
+            "(no validation.json), so its train episodes are no longer a split and it "
+            "cannot be resumed exactly; evaluate it as it is, or train a new run"
+        )
     if previous is not None and validation is not None and validation != previous["settings"]:
         changed = [
             f"validation {field.name}={getattr(previous['settings'], field.name)!r} "

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from grab_suite import cli
+from grab_suite.agents.ppo.training import read_metrics
 from grab_suite.plans import (
     REFLEX,
     best_run,
@@ -24,7 +25,7 @@ ROOT = Path(__file__).parents[1]
 TINY = """
 title = "tiny"
 runs_dir = "runs"
-seeds = [0]
+seeds = SEEDS
 
 [validation]
 every = 1
@@ -51,7 +52,7 @@ b = "noslip"
 
 def _write(tmp_path, text, name="plan.toml"):
     path = tmp_path / name
-    path.write_text(text)
+    path.write_text(text.replace("SEEDS", "[0]"))
     return path
 
 
@@ -60,8 +61,13 @@ def _write(tmp_path, text, name="plan.toml"):
     [
         (lambda t: t.replace('title = "tiny"', 'titel = "tiny"'), "titel"),
         (lambda t: t.replace('runs_dir = "runs"', 'runs_dir = "../elsewhere"'), "runs_dir"),
-        (lambda t: t.replace("seeds = [0]", "seeds = [0, 0]"), "seeds"),
-        (lambda t: t.replace("seeds = [0]", 'seeds = ["0"]'), "seeds"),
+        (lambda t: t.replace("seeds = SEEDS", "seeds = [0, 0]"), "seeds"),
+        (lambda t: t.replace("seeds = SEEDS", 'seeds = ["0"]'), "seeds"),
+        (lambda t: t.replace("every = 1", "every = 0"), "validation.every"),
+        (lambda t: t.replace("every = 1", "every = true"), "validation"),
+        (lambda t: t.replace('task = "stabilize_constant"\n', 'task = "hold"\n', 1), "hold"),
+        (lambda t: t.replace('task = "stabilize_constant"\n', "task = 3\n", 1), "slip.task"),
+        (lambda t: t.replace('a = "slip"', "a = [1]"), "comparisons[0].a"),
         (lambda t: t.replace("every = 1", "every = -1"), "validation"),
         (lambda t: t.replace('config = "quick"', 'config = "fast"', 1), "experiments.slip"),
         (lambda t: t.replace('task = "stabilize_constant"\n', 'tusk = "x"\n', 1), "tusk"),
@@ -117,12 +123,36 @@ def test_paired_comparison_by_hand():
     assert out["difference_pct"] == pytest.approx(50.0)
     assert out["fraction_a_longer"] == pytest.approx(2 / 3)
     assert out["fraction_b_longer"] == pytest.approx(1 / 3)
-    low, high = out["ci95_pct"]
+    low, high = out["ci95_pct_given_seeds"]
     assert low <= 50.0 <= high
-    # The interval is over resampled episodes: its ends are %s of resamples of them.
+    # Given the seeds, only episodes are resampled: its ends are %s of resamples of them.
     x = np.array([2.0, 2.0, 0.5])  # b is 1 everywhere: a resample's change is mean(x) - 1
     ends = [100 * (x[[i, i, i]].mean() - 1) for i in range(3)]
     assert min(ends) - 1e-9 <= low and high <= max(ends) + 1e-9
+    # Pairing: b varies a lot between episodes and a follows it closely, so the
+    # interval given the seeds is far narrower than an unpaired one would be.
+    rng = np.random.default_rng(1)
+    base = rng.uniform(0.2, 3.0, 60)
+    near = {f"e{i}": [1.1 * v + 0.01 * rng.standard_normal()] for i, v in enumerate(base)}
+    paired = paired_comparison(near, {f"e{i}": [v] for i, v in enumerate(base)})
+    assert paired["difference_pct"] == pytest.approx(10.0, abs=0.5)
+    low, high = paired["ci95_pct_given_seeds"]
+    assert 9.0 < low < 10.0 < high < 11.0
+    unpaired = [
+        100 * (1.1 * rng.choice(base, 60).mean() / rng.choice(base, 60).mean() - 1)
+        for _ in range(2000)
+    ]
+    assert np.percentile(unpaired, 97.5) - np.percentile(unpaired, 2.5) > 10 * (high - low)
+    # Seeds: two seeds of a that disagree by +-20% widen the interval that resamples
+    # them, and each seed alone is reported.
+    seeds = {f"e{i}": [1.3 * v, 0.9 * v] for i, v in enumerate(base)}
+    spread = paired_comparison(seeds, {f"e{i}": [v] for i, v in enumerate(base)})
+    assert spread["per_seed_difference_pct"] == pytest.approx([30.0, -10.0])
+    assert spread["difference_pct"] == pytest.approx(10.0)
+    assert spread["n_seeds"] == [2, 1]
+    with_seeds, given = spread["ci95_pct"], spread["ci95_pct_given_seeds"]
+    assert with_seeds[0] < given[0] and with_seeds[1] > given[1]
+    assert with_seeds[0] < 0 < 20 < with_seeds[1]  # the seeds alone span -10% to +30%
     same = paired_comparison(b, b)
     assert same["difference_pct"] == 0.0 and same["wilcoxon_p"] == 1.0
     with pytest.raises(ValueError, match="two common episodes"):
@@ -131,21 +161,30 @@ def test_paired_comparison_by_hand():
 
 @pytest.mark.slow
 def test_a_tiny_plan_trains_resumes_and_evaluates(tmp_path, capsys):
-    path = _write(tmp_path, TINY.replace("BATCHES", "1"))
+    path = tmp_path / "plan.toml"
+    path.write_text(TINY.replace("BATCHES", "1").replace("SEEDS", "[0, 1]"))
     plan = read_plan(path)
     statuses = run_plan(plan, parallel=2, progress=False)
-    assert [(s.experiment, s.batches_done) for s in statuses] == [("slip", 1), ("noslip", 1)]
+    assert [(s.experiment, s.seed, s.batches_done) for s in statuses] == [
+        ("slip", 0, 1),
+        ("noslip", 0, 1),
+        ("slip", 1, 1),
+        ("noslip", 1, 1),
+    ]
+    first = read_metrics(plan.run_dir("slip", 0) / "metrics.csv")
     # A longer plan continues each run from its checkpoint instead of starting again.
-    path.write_text(TINY.replace("BATCHES", "2"))
+    path.write_text(TINY.replace("BATCHES", "2").replace("SEEDS", "[0, 1]"))
     plan = read_plan(path)
     assert "--resume" in train_command(plan, "slip", 0)
     statuses = run_plan(plan, parallel=2, progress=False)
     assert all(s.finished and s.batches_done == 2 for s in statuses)
+    resumed = read_metrics(plan.run_dir("slip", 0) / "metrics.csv")
+    assert resumed[1]["collect_time_s"] == first[1]["collect_time_s"]  # batch 1 not redone
     assert all(s.best_batch is not None for s in statuses)
     log = (plan.run_dir("slip", 0) / "train.log").read_text()
     assert log.count("run: ") == 2  # two invocations, the second a resume
     assert cli.main(["plan", "status", str(path)]) == 0
-    assert "| slip/seed0 | 2/2 |" in capsys.readouterr().out
+    assert "| slip/seed0 | 2/2 | 2 |" in capsys.readouterr().out
     assert cli.main(["plan", "curves", str(path), "--out", str(tmp_path / "figures")]) == 0
     assert (tmp_path / "figures" / "curves_slip.png").stat().st_size > 0
 
@@ -156,12 +195,21 @@ def test_a_tiny_plan_trains_resumes_and_evaluates(tmp_path, capsys):
     assert "Paired comparisons" in printed
     data = json.loads((out / "validation" / "plan_evaluation.json").read_text())
     assert data["split"] == "validation" and data["n_episodes"] == 3
-    assert set(data["runs"]) == {"slip/seed0", "noslip/seed0", REFLEX}
+    runs = {f"{name}/seed{seed}" for name in ("slip", "noslip") for seed in (0, 1)}
+    assert set(data["runs"]) == runs | {REFLEX}
+    # Pooled: each episode's seeds averaged, then the mean over episodes.
+    pooled = data["experiments"]["slip"]
+    assert pooled["n_seeds"] == 2
+    means = [
+        (data["episodes"]["slip/seed0"][i] + data["episodes"]["slip/seed1"][i]) / 2
+        for i in data["episodes"]["slip/seed0"]
+    ]
+    assert pooled["policy_mean_s"] == pytest.approx(sum(means) / 3, rel=1e-12)
     # The paired comparison is the one of the per-episode durations it reports.
     episodes = data["episodes"]
     again = paired_comparison(
-        {i: [d] for i, d in episodes["slip/seed0"].items()},
-        {i: [d] for i, d in episodes["noslip/seed0"].items()},
+        {i: [d, episodes["slip/seed1"][i]] for i, d in episodes["slip/seed0"].items()},
+        {i: [d, episodes["noslip/seed1"][i]] for i, d in episodes["noslip/seed0"].items()},
     )
     assert data["comparisons"]["slip inputs"]["difference_pct"] == pytest.approx(
         again["difference_pct"], rel=1e-12
@@ -178,15 +226,14 @@ def test_a_tiny_plan_trains_resumes_and_evaluates(tmp_path, capsys):
     assert not (tmp_path / "shipped").exists()
     assert cli.main([*args, "--max-episodes", "3", "--split", "test"]) == 0
     shipped_dir = tmp_path / "shipped"
-    assert cli.main(ship) == 0
+    assert cli.main(ship) == 2  # a quick evaluation of 3 test episodes is no headline
+    assert "evaluated on the first 3 test episodes only" in capsys.readouterr().err
+    ship_best(plan, out / "test" / "plan_evaluation.json", shipped_dir, partial_ok=True)
     chosen = best_run(plan)
-    assert f"{chosen.experiment}/seed0" in capsys.readouterr().out
     shipped = json.loads((shipped_dir / "shipped_evaluation.json").read_text())
     tested = json.loads((out / "test" / "plan_evaluation.json").read_text())
-    assert (
-        shipped["mean_change_pct"]
-        == tested["runs"][f"{chosen.experiment}/seed0"]["mean_change_pct"]
-    )
+    name = f"{chosen.experiment}/seed{chosen.seed}"
+    assert shipped["mean_change_pct"] == tested["runs"][name]["mean_change_pct"]
     exported = torch.load(shipped_dir / "checkpoints/latest.pt", weights_only=True)
     best = torch.load(chosen.path / "checkpoints/best.pt", weights_only=True)
     for key, value in best["learner"]["networks"].items():

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -219,6 +220,24 @@ def test_validation_during_training_scores_keeps_the_best_and_resumes(tmp_path):
     if best > 0:
         for key, value in networks(tmp_path / f"full/checkpoints/ckpt_{best:05d}.pt").items():
             assert torch.equal(best_networks.state_dict()[key], value), key
+    # The resumed run kept the same best.pt.
+    best_half = networks(tmp_path / "half/checkpoints/best.pt")
+    for key, value in networks(tmp_path / "full/checkpoints/best.pt").items():
+        assert torch.equal(best_half[key], value), key
+    # Stopped after scoring batch 2 and before its checkpoint: the resume goes
+    # back to batch 1, and best.pt with it (the best of rows 0-1), then on.
+    crashed = tmp_path / "crashed"
+    shutil.copytree(tmp_path / "full", crashed)
+    (crashed / "checkpoints/ckpt_00002.pt").unlink()
+    shutil.copyfile(crashed / "checkpoints/ckpt_00001.pt", crashed / "checkpoints/latest.pt")
+    assert cli.main(["train", "--resume", str(crashed), "--batches", "1"]) == 0
+    early = scores[:2].index(max(scores[:2]))
+    state = torch.load(crashed / "checkpoints/best.pt", weights_only=True)
+    assert state["learner"]["num_learned_batches"] == early
+    assert [r["batch"] for r in read_metrics(crashed / "metrics.csv")] == [0, 1]
+    assert cli.main(["train", "--resume", str(crashed), "--batches", "2"]) == 0
+    for key, value in networks(tmp_path / "full/checkpoints/best.pt").items():
+        assert torch.equal(networks(crashed / "checkpoints/best.pt")[key], value), key
     # TensorBoard has the scores.
     events = EventAccumulator(str(tmp_path / "full/tensorboard"))
     events.Reload()

@@ -9,7 +9,8 @@ A run directory holds::
     tensorboard/                the same scalars for TensorBoard
     checkpoints/ckpt_XXXXX.pt   after XXXXX batches (every config.checkpoint_every, and the last)
     checkpoints/latest.pt       a copy of the newest checkpoint
-    checkpoints/best.pt         with an evaluator: the policy of its best score so far
+    checkpoints/best_XXXXX.pt   with an evaluator: the state after XXXXX batches, at each new best
+    checkpoints/best.pt         a copy of the newest best_XXXXX.pt: the policy of the best score
 
 Files are written through `grab_suite.fileio`, so a crash or a full disk leaves the
 previous version and no temporary file. Checkpoints load with
@@ -69,6 +70,7 @@ __all__ = [
     "load_policy",
     "read_config",
     "read_metrics",
+    "resume_point",
     "train",
 ]
 
@@ -115,16 +117,27 @@ class Evaluator(Protocol):
         ...
 
 
-def _write_checkpoint(directory: Path, state: dict[str, Any], num_batches: int) -> Path:
-    path = directory / f"ckpt_{num_batches:05d}.pt"
+def _write_checkpoint(
+    directory: Path,
+    state: dict[str, Any],
+    num_batches: int,
+    *,
+    prefix: str = "ckpt",
+    copy_to: str = _LATEST,
+) -> Path:
+    """Writes ``PREFIX_XXXXX.pt`` and a copy of it as ``copy_to``; returns the first."""
+    path = directory / f"{prefix}_{num_batches:05d}.pt"
     fileio.write_with(path, lambda file: torch.save(state, file))
-
-    def copy(file: BinaryIO) -> None:
-        with path.open("rb") as source:
-            shutil.copyfileobj(source, file)
-
-    fileio.write_with(directory / _LATEST, copy)
+    _copy_file(path, directory / copy_to)
     return path
+
+
+def _copy_file(source: Path, dest: Path) -> None:
+    def copy(file: BinaryIO) -> None:
+        with source.open("rb") as opened:
+            shutil.copyfileobj(opened, file)
+
+    fileio.write_with(dest, copy)
 
 
 def _read_checkpoint(path: Path, map_location: str | None = None) -> dict[str, Any]:
@@ -188,6 +201,16 @@ def _resume_state(directory: Path) -> tuple[Path, dict[str, Any]] | None:
             f"Remove {directory} to train from scratch"
         )
     return None
+
+
+def resume_point(out_dir: str | os.PathLike[str]) -> int:
+    """Batches of the checkpoint a resume of ``out_dir`` would start from (0: none).
+
+    Raises:
+      ValueError: there are checkpoints but none is intact.
+    """
+    resumed = _resume_state(Path(out_dir) / "checkpoints")
+    return 0 if resumed is None else int(resumed[1]["learner"]["num_learned_batches"])
 
 
 def read_config(path: str | os.PathLike[str]) -> PPOConfig:
@@ -292,6 +315,35 @@ def read_metrics(path: str | os.PathLike[str]) -> list[dict[str, float]]:
     return rows
 
 
+def _reconcile_best(checkpoints: Path, rows: Sequence[Mapping[str, Any]], start: int) -> None:
+    """Makes ``best.pt`` the best of the kept rows when a resume goes back before it.
+
+    Every new best is written as ``best_XXXXX.pt`` and copied to ``best.pt``.
+    A run that stopped after a best score and before its next checkpoint
+    resumes before that best: the ``best_XXXXX.pt`` past ``start`` are
+    removed, and ``best.pt`` becomes the best kept row's, as it was at
+    ``start`` in the uninterrupted run (the replay then re-scores the batches
+    and rewrites the later ones as that run did).
+    """
+    for path in checkpoints.glob("best_*.pt"):
+        try:
+            number = int(path.stem.removeprefix("best_"))
+        except ValueError:
+            continue
+        if number > start:
+            path.unlink()
+    scored = [(float(row[SCORE_COLUMN]), -int(row["batch"])) for row in rows if _scores([row])]
+    if not scored:
+        (checkpoints / BEST).unlink(missing_ok=True)
+        return
+    number = -max(scored)[1]  # the first of equal best scores
+    source = checkpoints / f"best_{number:05d}.pt"
+    if source.exists():
+        _copy_file(source, checkpoints / BEST)
+    else:  # a run from before best_XXXXX.pt files: keep what there is
+        _log.warning("%s is missing; %s is left as it was", source, checkpoints / BEST)
+
+
 def _scores(rows: Sequence[Mapping[str, Any]]) -> list[float]:
     """The `SCORE_COLUMN` values of the rows that have one, in row order."""
     scores = []
@@ -386,6 +438,8 @@ def train(
 
     rows: list[dict[str, Any]] = _read_rows(metrics_path, start)  # drops rows after it
     columns = CSV_COLUMNS + (() if evaluator is None else tuple(evaluator.columns))
+    # Columns the kept rows have beyond these (an earlier evaluator's) are kept too.
+    columns += tuple(dict.fromkeys(k for row in rows for k in row if k not in columns))
     if evaluator is not None and SCORE_COLUMN not in evaluator.columns:
         raise ValueError(f"the evaluator's columns {evaluator.columns} lack {SCORE_COLUMN!r}")
     if evaluator is not None and evaluator.every < 1:
@@ -393,6 +447,8 @@ def train(
     fileio.write_bytes(metrics_path, _csv_bytes(rows, columns))
     writer = SummaryWriter(str(out_dir / "tensorboard"), purge_step=start + 1 if start else None)
     best = max(_scores(rows), default=-math.inf)
+    if resumed is not None:
+        _reconcile_best(checkpoints, rows, start)
 
     def state_now() -> dict[str, Any]:
         return {
@@ -414,7 +470,7 @@ def train(
         score = float(scores[SCORE_COLUMN])
         if not math.isnan(score) and score > best:
             best = score
-            fileio.write_with(checkpoints / BEST, lambda file: torch.save(state_now(), file))
+            _write_checkpoint(checkpoints, state_now(), number, prefix="best", copy_to=BEST)
             _log.info("best %s %.4f after %d batches: %s", SCORE_COLUMN, score, number, BEST)
         return {name: scores[name] for name in evaluator.columns}
 
