@@ -1132,13 +1132,14 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         for path in plot_plan_curves(plan, out):
             print(path)
         return 0
-    print("| run | batches | checkpointed | env steps | best validation score | at batch |")
-    print("|---|---|---|---|---|---|")
+    print("| run | batches | checkpointed | env steps | hours | best validation score | at batch |")
+    print("|---|---|---|---|---|---|---|")
     for s in statuses:
         best = "" if s.best_batch is None else f"{s.best_score:+.1f}"
         print(
             f"| {s.experiment}/seed{s.seed} | {s.batches_done}/{s.batches} | {s.checkpointed} | "
-            f"{s.env_steps} | {best} | {'' if s.best_batch is None else s.best_batch} |"
+            f"{s.env_steps} | {s.wall_time_s / 3600:.2f} | {best} | "
+            f"{'' if s.best_batch is None else s.best_batch} |"
         )
     return 0
 

@@ -256,6 +256,7 @@ class RunStatus:
     best_score: float
     best_batch: int | None
     checkpointed: int = 0
+    wall_time_s: float = 0.0
 
     @property
     def finished(self) -> bool:
@@ -289,9 +290,20 @@ def plan_status(plan: Plan) -> list[RunStatus]:
                 best_score=best["val_score"] if best else math.nan,
                 best_batch=int(best["batch"]) if best else None,
                 checkpointed=_newest_checkpoint(run),
+                wall_time_s=_wall_time(rows),
             )
         )
     return out
+
+
+def _wall_time(rows: Sequence[Mapping[str, float]]) -> float:
+    """Seconds the kept rows took: collection, learning and validation (where recorded)."""
+    total = 0.0
+    for row in rows:
+        for key in ("collect_time_s", "learning_time_s", "val_time_s"):
+            value = row.get(key, math.nan)
+            total += 0.0 if math.isnan(value) else value
+    return total
 
 
 def _newest_checkpoint(run: Path) -> int:
@@ -637,7 +649,11 @@ def evaluate_plan(
         "best_experiment": best,
         "comparisons": comparisons,
         "steps": {
-            f"{s.experiment}/seed{s.seed}": {"env_steps": s.env_steps, "best_batch": s.best_batch}
+            f"{s.experiment}/seed{s.seed}": {
+                "env_steps": s.env_steps,
+                "best_batch": s.best_batch,
+                "wall_time_h": s.wall_time_s / 3600,
+            }
             for s in statuses
         },
         "episodes": {

@@ -184,7 +184,7 @@ def test_a_tiny_plan_trains_resumes_and_evaluates(tmp_path, capsys):
     log = (plan.run_dir("slip", 0) / "train.log").read_text()
     assert log.count("run: ") == 2  # two invocations, the second a resume
     assert cli.main(["plan", "status", str(path)]) == 0
-    assert "| slip/seed0 | 2/2 | 2 |" in capsys.readouterr().out
+    assert "| slip/seed0 | 2/2 | 2 | " in capsys.readouterr().out
     assert cli.main(["plan", "curves", str(path), "--out", str(tmp_path / "figures")]) == 0
     assert (tmp_path / "figures" / "curves_slip.png").stat().st_size > 0
 

@@ -63,6 +63,7 @@ from grab_suite.agents.ppo.networks import (
 __all__ = [
     "BEST",
     "CSV_COLUMNS",
+    "EVAL_TIME_COLUMN",
     "SCORE_COLUMN",
     "TIME_COLUMNS",
     "Evaluator",
@@ -85,6 +86,8 @@ BEST = "best.pt"  # checkpoints/best.pt: the evaluator's best policy so far
 SCORE_COLUMN = "val_score"
 # Columns whose values are wall-clock measurements (the rest are reproducible).
 TIME_COLUMNS = ("collect_time_s", "learning_time_s", "steps_per_s")
+# With an evaluator: the seconds its call took (a wall-clock measurement too).
+EVAL_TIME_COLUMN = "val_time_s"
 # metrics.csv columns: batch number (1-based), cumulative env steps, episode statistics
 # of the batch (see Batch.stats), the learner's METRICS, timings.
 CSV_COLUMNS = (
@@ -437,7 +440,7 @@ def train(
         _log.info("nothing to resume in %s; starting fresh", out_dir)
 
     rows: list[dict[str, Any]] = _read_rows(metrics_path, start)  # drops rows after it
-    columns = CSV_COLUMNS + (() if evaluator is None else tuple(evaluator.columns))
+    columns = CSV_COLUMNS + (() if evaluator is None else (*evaluator.columns, EVAL_TIME_COLUMN))
     # Columns the kept rows have beyond these (an earlier evaluator's) are kept too.
     columns += tuple(dict.fromkeys(k for row in rows for k in row if k not in columns))
     if evaluator is not None and SCORE_COLUMN not in evaluator.columns:
@@ -461,7 +464,9 @@ def train(
     def evaluate(number: int) -> dict[str, float]:
         """Scores the policy after ``number`` batches; keeps best.pt; returns the columns."""
         nonlocal best
+        began = time.perf_counter()
         scores = dict(evaluator(copy.deepcopy(networks)))
+        seconds = time.perf_counter() - began
         missing = [name for name in evaluator.columns if name not in scores]
         if missing:
             raise ValueError(f"the evaluator returned no {', '.join(missing)}")
@@ -472,7 +477,7 @@ def train(
             best = score
             _write_checkpoint(checkpoints, state_now(), number, prefix="best", copy_to=BEST)
             _log.info("best %s %.4f after %d batches: %s", SCORE_COLUMN, score, number, BEST)
-        return {name: scores[name] for name in evaluator.columns}
+        return {**{name: scores[name] for name in evaluator.columns}, EVAL_TIME_COLUMN: seconds}
 
     if evaluator is not None and start == 0:
         rows = [{"batch": 0, "env_steps": 0, **evaluate(0)}]
