@@ -24,6 +24,7 @@ __all__ = [
     "CACHE_ENV_VAR",
     "atomic_path",
     "cache_dir",
+    "read_json_object",
     "write_bytes",
     "write_figure",
     "write_json",
@@ -127,6 +128,23 @@ def write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
 def write_text(path: str | os.PathLike[str], text: str, *, encoding: str = "utf-8") -> Path:
     """Atomically writes ``text`` to ``path``."""
     return write_bytes(path, text.encode(encoding))
+
+
+def read_json_object(path: str | os.PathLike[str], what: str) -> dict[str, Any]:
+    """The JSON object in ``path``; ValueError naming the file (and ``what`` it should be).
+
+    Raises:
+      FileNotFoundError: no such file.
+      ValueError: not JSON, or JSON that is not an object.
+    """
+    path = Path(path)
+    try:
+        values = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(values, dict):
+        raise ValueError(f"{path}: not {what} (expected a JSON object)")
+    return values
 
 
 def write_json(path: str | os.PathLike[str], data: Any, *, indent: int | None = 2) -> Path:

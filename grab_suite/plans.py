@@ -717,12 +717,7 @@ def ship_best(
     if unfinished:
         raise ValueError(f"the plan's runs are not finished: {', '.join(unfinished)}")
     path = Path(evaluation)
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{path}: not valid JSON ({error})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: not a plan evaluation (expected a JSON object)")
+    data = fileio.read_json_object(path, "a plan evaluation")
     chosen = best_run(plan)
     name = f"{chosen.experiment}/seed{chosen.seed}"
     if data.get("split") != "test" or data.get("checkpoint") != BEST_CHECKPOINT:

@@ -398,13 +398,13 @@ def _read_validation(out: Path) -> dict[str, Any] | None:
     path = out / _VALIDATION_FILE
     if not path.exists():
         return None
+    fields = fileio.read_json_object(path, "a validation description")
     try:
-        fields = json.loads(path.read_text())
         settings = ValidationSettings(**fields["settings"])
         ids = [str(i) for i in fields["episode_ids"]]
         reference = fields.get("reference")
         reference = None if reference is None else _reference_from_json(reference)
-    except (json.JSONDecodeError, AttributeError, KeyError, TypeError, ValueError) as error:
+    except (AttributeError, KeyError, TypeError, ValueError) as error:
         raise ValueError(f"{path}: invalid validation description ({error})") from None
     return {"settings": settings, "episode_ids": ids, "reference": reference}
 

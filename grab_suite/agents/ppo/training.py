@@ -33,7 +33,6 @@ import copy
 import csv
 import dataclasses
 import io
-import json
 import logging
 import math
 import os
@@ -227,13 +226,7 @@ def read_config(path: str | os.PathLike[str]) -> PPOConfig:
 
 
 def _read_config_dict(path: Path) -> dict[str, Any]:
-    try:
-        values = json.loads(path.read_text())
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{path}: not valid JSON ({error})") from None
-    if not isinstance(values, dict):
-        raise ValueError(f"{path}: not a PPOConfig (expected a JSON object)")
-    return values
+    return fileio.read_json_object(path, "a PPOConfig")
 
 
 def check_run_dir(
