@@ -73,7 +73,7 @@ __all__ = [
 
 # RunSpec fields a plan sets (the action mode follows from the config: RunSpec.for_config).
 _SPEC_KEYS = ("config", "domain", "task", "action_space", "slip_horizon", "slip_prediction")
-_EXPERIMENT_KEYS = ("title", "batches", "set", *_SPEC_KEYS)
+_EXPERIMENT_KEYS = ("title", "batches", "set", "priority", *_SPEC_KEYS)
 _PLAN_KEYS = ("runs_dir", "seeds", "validation", "experiments", "comparisons", "title")
 REFLEX = "slip reflex"  # the non-learned controller every plan is compared with
 BEST_CHECKPOINT = "best.pt"  # what a run's validation chose (ppo.training.BEST)
@@ -88,6 +88,8 @@ class PlannedExperiment:
     spec: RunSpec
     batches: int
     overrides: Mapping[str, Any]
+    # Runs of a higher priority number are trained after all runs of lower ones.
+    priority: int = 0
 
     @property
     def steps(self) -> int:
@@ -121,8 +123,17 @@ class Plan:
         return self.runs_dir / experiment / f"seed{seed}"
 
     def runs(self) -> list[tuple[str, int]]:
-        """Every (experiment, seed), seed by seed: all experiments of seed 0 come first."""
-        return [(name, seed) for seed in self.seeds for name in self.experiments]
+        """Every (experiment, seed) in training order.
+
+        By priority (lower first), then seed by seed, then in the plan's order:
+        every experiment of a priority has its seed 0 before any has its seed 1.
+        """
+        order = {name: i for i, name in enumerate(self.experiments)}
+        pairs = [(name, seed) for seed in self.seeds for name in self.experiments]
+        return sorted(
+            pairs,
+            key=lambda p: (self.experiments[p[0]].priority, self.seeds.index(p[1]), order[p[0]]),
+        )
 
 
 def _fail(path: Path, key: str, why: str) -> ValueError:
@@ -232,7 +243,12 @@ def _experiment(path: Path, name: str, entry: Any) -> PlannedExperiment:
         raise _fail(
             path, where, f"names no suite task {spec.domain}/{spec.task} (`grab-suite tasks`)"
         )
-    return PlannedExperiment(name, str(entry.get("title", name)), spec, batches, dict(overrides))
+    priority = entry.get("priority", 0)
+    if type(priority) is not int or priority < 0:
+        raise _fail(path, f"{where}.priority", f"must be an integer >= 0, got {priority!r}")
+    return PlannedExperiment(
+        name, str(entry.get("title", name)), spec, batches, dict(overrides), priority
+    )
 
 
 # -- running -------------------------------------------------------------------

@@ -72,6 +72,7 @@ def _write(tmp_path, text, name="plan.toml"):
         (lambda t: t.replace('config = "quick"', 'config = "fast"', 1), "experiments.slip"),
         (lambda t: t.replace('task = "stabilize_constant"\n', 'tusk = "x"\n', 1), "tusk"),
         (lambda t: t.replace("batches = 2", "batches = 0", 1), "experiments.slip.batches"),
+        (lambda t: t.replace("batches = 2", "batches = 2\npriority = -1", 1), "slip.priority"),
         (lambda t: t.replace("batch_size = 64", "seed = 3", 1), "experiments.slip.set"),
         (lambda t: t.replace("batch_size = 64", "batch_sise = 64", 1), "batch_sise"),
         (lambda t: t.replace('b = "noslip"', 'b = "nothing"'), "comparisons[0].b"),
@@ -102,6 +103,10 @@ def test_the_suites_learning_plan():
     assert plan.experiments["reflex"].spec.action_space == "reflex_grip"
     assert plan.experiments["thesis"].spec.config == "thesis"
     assert plan.experiments["thesis"].overrides.keys() <= {"checkpoint_every"}  # as published
+    # (a)-(c) train all their seeds before (d) begins.
+    order = plan.runs()
+    assert order[:3] == [("slip", 0), ("noslip", 0), ("reflex", 0)]
+    assert [name for name, _ in order[-3:]] == ["thesis"] * 3
     pairs = {(c.a, c.b) for c in plan.comparisons}
     assert ("slip", "noslip") in pairs and ("reflex", REFLEX) in pairs
     assert plan.runs_dir == ROOT / "experiments" / "runs" / "learning"
