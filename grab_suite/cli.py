@@ -1095,6 +1095,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         plan_status,
         plot_plan_curves,
         read_plan,
+        reflex_validation,
         run_plan,
         ship_best,
     )
@@ -1129,8 +1130,10 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     else:
         statuses = plan_status(plan)
     if args.action == "curves":
-        for path in plot_plan_curves(plan, out):
+        reflex = reflex_validation(plan, workers=args.workers)
+        for path in plot_plan_curves(plan, out, reflex=reflex):
             print(path)
+        print(f"slip reflex on the validation episodes: {reflex['val_score']:+.1f}")
         return 0
     print("| run | batches | checkpointed | env steps | hours | best validation score | at batch |")
     print("|---|---|---|---|---|---|---|")

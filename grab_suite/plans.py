@@ -67,6 +67,7 @@ __all__ = [
     "plan_status",
     "plot_plan_curves",
     "read_plan",
+    "reflex_validation",
     "run_plan",
     "ship_best",
 ]
@@ -359,11 +360,11 @@ def train_command(plan: Plan, experiment: str, seed: int) -> list[str]:
     return command
 
 
-def _shared_reference_run(plan: Plan, run: Path) -> Path | None:
-    """A run of the plan already scored on the plan's validation episodes, if any."""
+def _shared_reference_run(plan: Plan, skip: Path | None = None) -> Path | None:
+    """A run of the plan (not ``skip``) already scored on its validation episodes, if any."""
     for name, seed in plan.runs():
         other = plan.run_dir(name, seed)
-        if other == run:
+        if other == skip:
             continue
         try:
             fields = json.loads((other / "validation.json").read_text())
@@ -439,8 +440,65 @@ def run_plan(
 # -- curves --------------------------------------------------------------------
 
 
-def plot_plan_curves(plan: Plan, out: str | os.PathLike[str]) -> list[str]:
-    """One figure per experiment: the validation score and batch return of every seed."""
+_REFLEX_FILE = "reflex_validation.json"
+
+
+def reflex_validation(plan: Plan, *, workers: int = 1) -> dict[str, Any]:
+    """The slip reflex on the plan's validation episodes, scored as its runs are.
+
+    The reflex (on ``stabilize_exponential``, its slip inputs, as
+    ``evaluate_plan`` runs it) replays the episodes the runs are scored on,
+    against the same baseline and sweep (a run's ``validation.json`` when one
+    has them, else replayed here). Cached in ``RUNS_DIR/reflex_validation.json``
+    for those episodes. Returns ``val_score``, ``val_change_pct``,
+    ``val_pareto_margin_pct``, ``val_mean_grip_force_N`` and the episode ids.
+    """
+    from grab_suite.agents.reflex import SlipReflex
+    from grab_suite.evaluation import compare, run_actor
+    from grab_suite.runs import VALIDATION_SCORES, ValidationEvaluator, validation_reference
+
+    path = plan.runs_dir / _REFLEX_FILE
+    spec = next(iter(plan.experiments.values())).spec
+    evaluator_spec = dataclasses.replace(spec, task="stabilize_exponential")
+    shared = _shared_reference_run(plan)
+    reference = None if shared is None else validation_reference(shared, spec, plan.validation)
+    evaluator = ValidationEvaluator(
+        evaluator_spec, plan.validation, workers=workers, reference=reference
+    )
+    if path.exists():
+        cached = fileio.read_json_object(path, "a reflex validation")
+        if cached.get("episode_ids") == evaluator.episode_ids:
+            return cached
+    baseline, sweep = evaluator.reference()
+    results = run_actor(
+        SlipReflex,
+        task="stabilize_exponential",
+        source=evaluator.episodes,
+        workers=workers,
+        progress=False,
+    )
+    comparison = compare(results, baseline, sweep)
+    margin = comparison.get("pareto_margin_pct")
+    values: dict[str, Any] = {
+        "episode_ids": evaluator.episode_ids,
+        "val_stable_duration_s": comparison["policy_mean_s"],
+        "val_change_pct": comparison["mean_change_pct"],
+        "val_mean_grip_force_N": comparison["policy_mean_grip_force_N"],
+        "val_pareto_margin_pct": math.nan if margin is None else float(margin),
+    }
+    values["val_score"] = values[VALIDATION_SCORES[plan.validation.score]]
+    fileio.write_json(path, values)
+    return values
+
+
+def plot_plan_curves(
+    plan: Plan, out: str | os.PathLike[str], *, reflex: Mapping[str, Any] | None = None
+) -> list[str]:
+    """One figure per experiment: the validation score and batch return of every seed.
+
+    ``reflex`` (`reflex_validation`) draws the slip reflex's validation score
+    as a line to beat.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -461,7 +519,9 @@ def plot_plan_curves(plan: Plan, out: str | os.PathLike[str]) -> list[str]:
                 score.plot(*zip(*scored, strict=True), "o-", ms=3, label=f"seed {seed}")
             if trained:
                 returns.plot(*zip(*trained, strict=True), lw=0.8, label=f"seed {seed}")
-        score.axhline(0.0, color="grey", lw=0.8, ls=":")
+        score.axhline(0.0, color="grey", lw=0.8, ls=":", label="baseline")
+        if reflex is not None:
+            score.axhline(reflex["val_score"], color="k", lw=0.9, ls="--", label=REFLEX)
         metric = {
             "duration": "change in mean stable duration (%)",
             "pareto_margin": "Pareto margin (%)",

@@ -72,6 +72,7 @@ __all__ = [
     "run_controller",
     "train_run",
     "validation_episodes",
+    "validation_reference",
 ]
 
 ACTION_SPACES = ("grip", "reflex_grip", "joint")
@@ -380,8 +381,16 @@ def read_validation_settings(run: str | os.PathLike[str]) -> ValidationSettings 
     return None if previous is None else previous["settings"]
 
 
-def _shared_reference(run: Path, spec: RunSpec, settings: ValidationSettings) -> Reference:
-    """Another run's validation reference, if it was replayed on this run's episodes."""
+def validation_reference(
+    run: str | os.PathLike[str], spec: RunSpec, settings: ValidationSettings
+) -> Reference:
+    """A run's validation baseline and sweep, for another run scored on the same episodes.
+
+    Raises:
+      FileNotFoundError: ``run`` has none.
+      ValueError: ``run`` was scored on other episodes than ``spec`` and ``settings`` give.
+    """
+    run = Path(run)
     other = _read_validation(run)
     if other is None or other["reference"] is None:
         raise FileNotFoundError(f"{run / _VALIDATION_FILE}: no validation reference to reuse")
@@ -541,7 +550,7 @@ def train_run(
     if validation.every > 0:
         reference = None if previous is None else previous["reference"]
         if reference is None and reference_from is not None:
-            reference = _shared_reference(Path(reference_from), spec, validation)
+            reference = validation_reference(Path(reference_from), spec, validation)
         evaluator = ValidationEvaluator(
             spec, validation, seed=config.seed, workers=workers, reference=reference
         )

@@ -192,6 +192,12 @@ def test_a_tiny_plan_trains_resumes_and_evaluates(tmp_path, capsys):
     assert "| slip/seed0 | 2/2 | 2 | " in capsys.readouterr().out
     assert cli.main(["plan", "curves", str(path), "--out", str(tmp_path / "figures")]) == 0
     assert (tmp_path / "figures" / "curves_slip.png").stat().st_size > 0
+    assert "slip reflex on the validation episodes" in capsys.readouterr().out
+    reflex = json.loads((plan.runs_dir / "reflex_validation.json").read_text())
+    assert (
+        reflex["episode_ids"]
+        == json.loads((plan.run_dir("slip", 0) / "validation.json").read_text())["episode_ids"]
+    )
 
     out = tmp_path / "report"
     args = ["plan", "evaluate", str(path), "--out", str(out), "--workers", "1"]
