@@ -45,6 +45,7 @@ from grab_suite.replay import (
 from grab_suite.transfer import usable_episodes
 
 __all__ = [
+    "SWEEP_OVERGRIPS",
     "ActorFactory",
     "BaselineActor",
     "EpisodeResult",
@@ -55,6 +56,7 @@ __all__ = [
     "paired_pct_interval",
     "pareto_curve",
     "pareto_margin",
+    "records_by_overgrip",
     "run_actor",
     "write_evaluation_report",
 ]
@@ -280,7 +282,8 @@ def pareto_margin(
 SWEEP_OVERGRIPS = (1.2, 1.5, 1.8, 2.4, 3.0)
 
 
-def _records_by_overgrip(records: Sequence[Any]) -> dict[float, list[Any]]:
+def records_by_overgrip(records: Sequence[Any]) -> dict[float, list[Any]]:
+    """Overgrip -> its records (anything with ``overgrip``), in the records' order."""
     sweep: dict[float, list[Any]] = {}
     for r in records:
         sweep.setdefault(float(r.overgrip), []).append(r)
@@ -317,7 +320,7 @@ def evaluate_controllers(
     out: dict[str, Any] = {}
     for split in splits:
         episodes = domain_episodes(domain, source, split=split, max_episodes=max_episodes)
-        sweep = _records_by_overgrip(
+        sweep = records_by_overgrip(
             run_baseline(episodes, overgrips=overgrips, workers=workers, progress=progress)
         )
         baseline = sweep[float(overgrips[0])]

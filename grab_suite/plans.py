@@ -57,6 +57,8 @@ from grab_suite.agents.ppo import get_config
 from grab_suite.runs import RunSpec, ValidationSettings
 
 __all__ = [
+    "BEST_CHECKPOINT",
+    "REFLEX",
     "Comparison",
     "Plan",
     "PlannedExperiment",
@@ -69,7 +71,9 @@ __all__ = [
     "read_plan",
     "reflex_validation",
     "run_plan",
+    "seed_and_episode_interval",
     "ship_best",
+    "train_command",
 ]
 
 # RunSpec fields a plan sets (the action mode follows from the config: RunSpec.for_config).

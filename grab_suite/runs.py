@@ -332,9 +332,9 @@ class ValidationEvaluator:
         """
         if self._reference is None:
             from grab_suite.analysis.baseline import run_baseline
-            from grab_suite.evaluation import SWEEP_OVERGRIPS, _records_by_overgrip
+            from grab_suite.evaluation import SWEEP_OVERGRIPS, records_by_overgrip
 
-            sweep = _records_by_overgrip(
+            sweep = records_by_overgrip(
                 run_baseline(
                     self.episodes, overgrips=SWEEP_OVERGRIPS, workers=self.workers, progress=False
                 )
