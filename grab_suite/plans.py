@@ -676,7 +676,7 @@ def evaluate_plan(
         max_episodes=max_episodes,
         workers=workers,
         progress=progress,
-        domain=_one_domain(plan),
+        domain=next(iter(plan.experiments.values())).spec.domain,  # one: read_plan checks
     )[split]
     durations: dict[str, dict[str, list[float]]] = {}
     for name, results in evaluation["results"].items():
@@ -840,15 +840,6 @@ def ship_best(
         checkpoint=chosen.path / "checkpoints" / BEST_CHECKPOINT,
         evaluation=shipped,
     )
-
-
-def _one_domain(plan: Plan) -> str:
-    domains = {entry.spec.domain for entry in plan.experiments.values()}
-    if len(domains) != 1:
-        raise ValueError(
-            f"a plan's experiments must share one domain to be compared, got {domains}"
-        )
-    return domains.pop()
 
 
 def _pooled(

@@ -27,7 +27,6 @@ Action spaces:
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import functools
 import json
@@ -347,11 +346,12 @@ class ValidationEvaluator:
         return self._reference
 
     def __call__(self, networks: Any) -> dict[str, float]:
+        """Scores ``networks`` (``ppo.train`` passes a copy: they are used as they are)."""
         from grab_suite.evaluation import compare, run_actor
 
         baseline, sweep = self.reference()
         controller, kwargs = _controller_of(
-            self.spec, functools.partial(_evaluation_actor, copy.deepcopy(networks), self._seed)
+            self.spec, functools.partial(_evaluation_actor, networks, self._seed)
         )
         results = run_actor(
             controller,
