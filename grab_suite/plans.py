@@ -264,8 +264,9 @@ class RunStatus:
     """How far one run of a plan is.
 
     ``batches_done`` is what ``metrics.csv`` records; a resume starts from
-    ``checkpointed``, the newest checkpoint on disk (checkpoints are not
-    committed, so in a fresh clone an unfinished run starts again from 0).
+    ``checkpointed``, the batches of the checkpoint ``grab-suite train --resume``
+    would read (``checkpoints/latest.pt``, kept in git, else the newest intact
+    ``ckpt_XXXXX.pt``; 0: none, the run starts again).
     """
 
     experiment: str
@@ -328,13 +329,12 @@ def _wall_time(rows: Sequence[Mapping[str, float]]) -> float:
 
 
 def _newest_checkpoint(run: Path) -> int:
-    numbers = [0]
-    for path in (run / "checkpoints").glob("ckpt_*.pt"):
-        try:
-            numbers.append(int(path.stem.removeprefix("ckpt_")))
-        except ValueError:
-            continue
-    return max(numbers)
+    from grab_suite.agents.ppo.training import resume_point
+
+    try:
+        return resume_point(run)
+    except ValueError:  # none intact: the resume will say so, naming them
+        return 0
 
 
 def train_command(plan: Plan, experiment: str, seed: int) -> list[str]:

@@ -1,6 +1,8 @@
 """Experiment plans: the file's checks, the suite's own plan, paired comparisons, a tiny plan."""
 
 import json
+import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -190,6 +192,10 @@ def test_a_tiny_plan_trains_resumes_and_evaluates(tmp_path, capsys):
     assert log.count("run: ") == 2  # two invocations, the second a resume
     assert cli.main(["plan", "status", str(path)]) == 0
     assert "| slip/seed0 | 2/2 | 2 | " in capsys.readouterr().out
+    # A fresh clone has only the checkpoints git keeps; the resume point is latest.pt's.
+    for numbered in (plan.run_dir("slip", 0) / "checkpoints").glob("ckpt_*.pt"):
+        numbered.unlink()
+    assert plan_status(plan)[0].checkpointed == 2
     assert cli.main(["plan", "curves", str(path), "--out", str(tmp_path / "figures")]) == 0
     assert (tmp_path / "figures" / "curves_slip.png").stat().st_size > 0
     assert "slip reflex on the validation episodes" in capsys.readouterr().out
@@ -265,3 +271,20 @@ def test_a_tiny_plan_trains_resumes_and_evaluates(tmp_path, capsys):
     # A run without the asked-for checkpoint is named.
     assert cli.main([*args, "--checkpoint", "ckpt_00099.pt"]) == 2
     assert "ckpt_00099.pt" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_git_keeps_what_a_plan_resumes_from():
+    root = ROOT.resolve()
+    if not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    run = "experiments/runs/learning/slip/seed0"
+
+    def ignored(path: str) -> bool:
+        command = ["git", "-C", str(root), "check-ignore", "-q", "--no-index", path]
+        return subprocess.run(command, check=False).returncode == 0
+
+    for kept in ("metrics.csv", "validation.json", "checkpoints/best.pt", "checkpoints/latest.pt"):
+        assert not ignored(f"{run}/{kept}"), kept
+    for dropped in ("checkpoints/ckpt_00010.pt", "checkpoints/best_00020.pt", "train.log"):
+        assert ignored(f"{run}/{dropped}"), dropped
