@@ -17,7 +17,7 @@ $(VENV)/.installed: setup.cfg pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -c constraints.txt -e '.[test,grab,ray]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[test,grab,ray,warp]'
 	touch $@
 
 system-deps:

@@ -91,6 +91,8 @@ __all__ = [
     "GraspLoss",
     "GraspStability",
     "HandsBySubject",
+    "ReplayLayout",
+    "ReplayStart",
     "SlipOutlook",
     "SubstepRecord",
     "TaskConfig",
@@ -192,6 +194,87 @@ class SubstepRecord:
     displacement_m: np.ndarray
     rotation_deg: np.ndarray
     lost: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayLayout:
+    """Where a compiled model's task quantities are, for stepping its episodes elsewhere.
+
+    ``GraspStability.replay_layout`` gives it for the current model; indices
+    are into that model's arrays (``grab_suite.batched`` steps many worlds of
+    it at once).
+
+    Attributes:
+      actuator_ids, joint_qpos_adr, joint_dof_adr: (20,) the hand's motors and
+        joints, in the order of the actions and observations.
+      force_limits: (20,) the motors' symmetric limits (N*m).
+      segment_lengths: (20,) the hand's ``segment_lengths`` observation (m).
+      wrist_body_id, object_body_id: The hand's root body and the object's body.
+      segment_body_ids: (15,) each contact segment's body.
+      hand_geom_ids, object_geom_ids: The geoms whose contacts make the grip force.
+      mocap_id: The wrist target's mocap index.
+      contact_adr: (15,) ``sensordata`` address of each segment's contact
+        sensor (found, force, position, normal).
+      wrist_linvel_adr, wrist_angvel_adr: ``sensordata`` address of the wrist's
+        velocity sensors (3 values each).
+      acc_columns: (nsensordata,) the columns computed in the acceleration stage.
+      columns: The slip signals' columns (``SignalColumns``).
+      pose_columns: The object's position and quaternion in the wrist frame.
+    """
+
+    actuator_ids: np.ndarray
+    joint_qpos_adr: np.ndarray
+    joint_dof_adr: np.ndarray
+    force_limits: np.ndarray
+    segment_lengths: np.ndarray
+    wrist_body_id: int
+    object_body_id: int
+    segment_body_ids: np.ndarray
+    hand_geom_ids: np.ndarray
+    object_geom_ids: np.ndarray
+    mocap_id: int
+    contact_adr: np.ndarray
+    wrist_linvel_adr: int
+    wrist_angvel_adr: int
+    acc_columns: np.ndarray
+    columns: SignalColumns
+    pose_columns: tuple[np.ndarray, np.ndarray]
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayStart:
+    """The state an episode starts from, as ``initialize_episode`` set it.
+
+    ``GraspStability.replay_start`` gives it after a reset. The physics steps
+    after the reset see the wrist target at ``wrist_positions[min(k + 1, N - 1)]``
+    (``MocapWrist.before_substep``).
+
+    Attributes:
+      episode_id: The episode.
+      qpos, qvel, act, ctrl, mocap_pos, mocap_quat: The reset's ``mjData`` fields.
+      joint_forces: (20,) the initial joint forces (the baseline's commands).
+      wrist_positions, wrist_quaternions: (N, 3), (N, 4) the wrist target at
+        the physics rate.
+      duration: How long the trajectory is replayed (s).
+      initial_rel_pos, initial_rel_mat: The object's pose in the wrist frame
+        at the reset: what the grasp-loss test compares with.
+      initial_pose_reading: The same pose as the pose sensors read it.
+    """
+
+    episode_id: str
+    qpos: np.ndarray
+    qvel: np.ndarray
+    act: np.ndarray
+    ctrl: np.ndarray
+    mocap_pos: np.ndarray
+    mocap_quat: np.ndarray
+    joint_forces: np.ndarray
+    wrist_positions: np.ndarray
+    wrist_quaternions: np.ndarray
+    duration: float
+    initial_rel_pos: np.ndarray
+    initial_rel_mat: np.ndarray
+    initial_pose_reading: tuple[np.ndarray, np.ndarray]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -856,6 +939,63 @@ class GraspStability(composer.Task):
         self._schedule = PredictionSchedule(self._predictor, self._prediction, self._n_substeps)
         self._exact_predictor = None
         self._live_model = model
+
+    def replay_layout(self, physics: mjcf.Physics) -> ReplayLayout:
+        """Where the current compiled model's task quantities are (after a compile)."""
+        if self._columns is None:
+            raise RuntimeError("replay_layout needs a compiled model: reset the environment first")
+        hand, model = self._hand, physics.model.ptr
+
+        def sensor_adr(sensor: mjcf.Element) -> int:
+            return int(model.sensor_adr[physics.bind(sensor).element_id])
+
+        joints = physics.bind(self._hand.joints)
+        return ReplayLayout(
+            actuator_ids=self._actuator_ids.copy(),
+            joint_qpos_adr=np.array(joints.qposadr, dtype=int),
+            joint_dof_adr=np.array(joints.dofadr, dtype=int),
+            force_limits=np.array(hand.force_limits, dtype=float),
+            segment_lengths=hand.skeleton.segment_lengths.astype(np.float64),
+            wrist_body_id=self._wrist_body_id,
+            object_body_id=self._object_body_id,
+            segment_body_ids=np.array(
+                [physics.bind(g.parent).element_id for g in hand.contact_geoms], dtype=int
+            ),
+            hand_geom_ids=self._hand_geom_ids.copy(),
+            object_geom_ids=self._object_geom_ids.copy(),
+            mocap_id=int(physics.bind(self._wrist.body).mocapid),
+            contact_adr=np.array([sensor_adr(c) for c in self._contacts.contact_sensors]),
+            wrist_linvel_adr=sensor_adr(hand.wrist_linear_velocity_sensor),
+            wrist_angvel_adr=sensor_adr(hand.wrist_angular_velocity_sensor),
+            acc_columns=self._acc_columns.copy(),
+            columns=self._columns,
+            pose_columns=(self._pose_columns[0].copy(), self._pose_columns[1].copy()),
+        )
+
+    def replay_start(self, physics: mjcf.Physics) -> ReplayStart:
+        """The state the current episode started from (call it right after the reset)."""
+        plan, data = self._plan(self._episode), physics.data
+        if data.time != 0.0:
+            raise RuntimeError("replay_start reads the reset state: call it before stepping")
+        return ReplayStart(
+            episode_id=self._episode.id,
+            qpos=np.array(data.qpos),
+            qvel=np.array(data.qvel),
+            act=np.array(data.act),
+            ctrl=np.array(data.ctrl),
+            mocap_pos=np.array(data.mocap_pos),
+            mocap_quat=np.array(data.mocap_quat),
+            joint_forces=plan.joint_forces.copy(),
+            wrist_positions=plan.wrist_pos.copy(),
+            wrist_quaternions=plan.wrist_quat.copy(),
+            duration=plan.duration,
+            initial_rel_pos=self._initial_rel_pos.copy(),
+            initial_rel_mat=self._initial_rel_mat.copy(),
+            initial_pose_reading=(
+                self._initial_pose_reading[0].copy(),
+                self._initial_pose_reading[1].copy(),
+            ),
+        )
 
     def initialize_episode(
         self, physics: mjcf.Physics, random_state: np.random.RandomState

@@ -32,6 +32,7 @@ STAGES = (
     "grab_suite.tasks",
     "grab_suite.agents",
     "grab_suite.analysis",
+    "grab_suite.batched",
 )
 
 

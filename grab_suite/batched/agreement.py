@@ -1,0 +1,176 @@
+"""How closely the batched backend follows the CPU suite on the same episodes and actions.
+
+``cpu_agreement`` replays every episode of some groups twice, with the same
+seeded residual actions: once in the CPU suite (``suite.load`` with the
+group's episodes, one episode at a time) and once in a ``BatchedGraspEnv``
+(all of a group's episodes as its worlds, started together). It compares
+each observation group by group, the step each episode ends on, and the
+episode metrics. The two are not bit for bit alike: Warp computes in float32
+(the CPU suite in float64), and contact dynamics amplify round-off, so the
+errors are reported as distributions (docs/batched.md states the tolerances
+the tests hold them to).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from grab_suite.batched.groups import GraspGroup
+from grab_suite.observables import presets as obs_presets
+
+__all__ = ["Agreement", "cpu_agreement"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Agreement:
+    """The comparison of ``cpu_agreement``.
+
+    Attributes:
+      episode_ids: The episodes compared.
+      cpu_steps, batched_steps: (E,) the control step each episode ended on.
+      errors: Per observation group, the absolute errors of every compared
+        value (steps up to the earlier of the two ends).
+      early_errors: The same over the first ``early_steps`` control steps.
+      early_steps: How many steps ``early_errors`` covers.
+      cpu_metrics, batched_metrics: Each episode's ``episode_metrics``.
+    """
+
+    episode_ids: tuple[str, ...]
+    cpu_steps: np.ndarray
+    batched_steps: np.ndarray
+    errors: Mapping[str, np.ndarray]
+    early_errors: Mapping[str, np.ndarray]
+    early_steps: int
+    cpu_metrics: tuple[dict, ...]
+    batched_metrics: tuple[dict, ...]
+
+    @property
+    def termination_agreement(self) -> float:
+        """Share of episodes that end on the same control step."""
+        return float(np.mean(self.cpu_steps == self.batched_steps))
+
+    def summary(self) -> dict[str, float]:
+        """The figures a report gives (errors as 99th percentiles and maxima)."""
+        out: dict[str, float] = {
+            "episodes": float(len(self.episode_ids)),
+            "termination_agreement": self.termination_agreement,
+        }
+        for name, values in self.errors.items():
+            out[f"{name}_p99"] = float(np.percentile(values, 99)) if len(values) else 0.0
+            out[f"{name}_max"] = float(values.max()) if len(values) else 0.0
+        same = self.cpu_steps == self.batched_steps
+        durations = [
+            abs(a["stable_duration_s"] - b["stable_duration_s"])
+            for a, b, s in zip(self.cpu_metrics, self.batched_metrics, same)
+            if s
+        ]
+        out["duration_error_s_max"] = float(max(durations, default=0.0))
+        relative = [
+            abs(a["mean_grip_force_N"] - b["mean_grip_force_N"]) / a["mean_grip_force_N"]
+            for a, b in zip(self.cpu_metrics, self.batched_metrics)
+            if a["mean_grip_force_N"] > 1.0
+        ]
+        out["grip_force_relative_error_median"] = float(np.median(relative)) if relative else 0.0
+        out["grip_force_relative_error_max"] = float(max(relative, default=0.0))
+        return out
+
+
+def _group_slices(settings: obs_presets.ObservationSettings) -> dict[str, slice]:
+    slices, start = {}, 0
+    for name, spec in settings._asdict().items():
+        if spec.enabled:
+            size = obs_presets.SIZES[name]
+            slices[name] = slice(start, start + size)
+            start += size
+    return slices
+
+
+def cpu_agreement(
+    groups: Sequence[GraspGroup],
+    *,
+    action_std: float = 0.02,
+    seed: int = 0,
+    early_steps: int = 10,
+    device: str = "cpu",
+) -> Agreement:
+    """Replays the groups' episodes in both backends and compares them (module docstring).
+
+    Args:
+      groups: Groups of one named task (``grasp_groups``).
+      action_std: Standard deviation of the Gaussian residual actions (N*m).
+      seed: Seeds the actions.
+      early_steps: Steps ``Agreement.early_errors`` covers.
+      device: The Warp device.
+    """
+    from grab_suite import suite
+    from grab_suite.batched.env import BatchedGraspEnv
+
+    rng = np.random.default_rng(seed)
+    ids, cpu_steps, batched_steps, cpu_metrics, batched_metrics = [], [], [], [], []
+    errors: dict[str, list[np.ndarray]] = {}
+    early: dict[str, list[np.ndarray]] = {}
+    for group in groups:
+        settings = group.observation_settings
+        slices = _group_slices(settings)
+        kwargs = dict(group.task_kwargs, episodes=list(group.episodes), random=0)
+        cpu = suite.load(group.key[1], group.task, task_kwargs=kwargs)
+        references = []
+        for episode_id in group.episode_ids:
+            cpu.task.select_episode(episode_id)
+            step = cpu.reset()
+            observations = [obs_presets.flatten(step.observation, settings)]
+            actions = []
+            while not step.last():
+                actions.append(rng.normal(0.0, action_std, cpu.action_spec().shape))
+                step = cpu.step(actions[-1])
+                observations.append(obs_presets.flatten(step.observation, settings))
+            references.append((np.array(observations), np.array(actions)))
+            cpu_metrics.append(dict(cpu.task.episode_metrics))
+        worlds = len(group)
+        env = BatchedGraspEnv(group, worlds, device=device)
+        first = env.reset(np.arange(worlds)).cpu().numpy()
+        seen = [[first[w]] for w in range(worlds)]
+        ended_at: list[int | None] = [None] * worlds
+        metrics: list[dict | None] = [None] * worlds
+        longest = max(len(actions) for _, actions in references)
+        for k in range(longest):
+            action = np.zeros((worlds, env.action_size), dtype=np.float32)
+            for w, (_, actions) in enumerate(references):
+                if ended_at[w] is None and k < len(actions):
+                    action[w] = actions[k]
+            result = env.step(action)
+            final = result.final_observation.cpu().numpy()
+            ended = result.ended.cpu().numpy()
+            for w in range(worlds):
+                if ended_at[w] is None:
+                    seen[w].append(final[w])
+                    if ended[w]:
+                        ended_at[w] = k + 1
+            for entry in result.metrics:
+                if metrics[entry["world"]] is None:
+                    metrics[entry["world"]] = entry
+            if all(e is not None for e in ended_at):
+                break
+        for w, (observations, actions) in enumerate(references):
+            n = min(len(seen[w]), len(observations))
+            difference = np.abs(np.array(seen[w][:n]) - observations[:n])
+            for name, columns in slices.items():
+                errors.setdefault(name, []).append(difference[:, columns].ravel())
+                early.setdefault(name, []).append(difference[: early_steps + 1, columns].ravel())
+            ids.append(group.episode_ids[w])
+            cpu_steps.append(len(actions))
+            batched_steps.append(ended_at[w] if ended_at[w] is not None else -1)
+            batched_metrics.append(metrics[w] or {})
+    return Agreement(
+        episode_ids=tuple(ids),
+        cpu_steps=np.array(cpu_steps),
+        batched_steps=np.array(batched_steps),
+        errors={k: np.concatenate(v) for k, v in errors.items()},
+        early_errors={k: np.concatenate(v) for k, v in early.items()},
+        early_steps=early_steps,
+        cpu_metrics=tuple(cpu_metrics),
+        batched_metrics=tuple(batched_metrics),
+    )

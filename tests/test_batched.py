@@ -1,0 +1,162 @@
+"""The batched backend (MuJoCo Warp, CPU device) against the CPU suite, and on its own."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("mujoco_warp", reason="the batched backend needs the warp extra")
+
+from grab_suite.batched import BatchedGraspEnv, grasp_groups
+from grab_suite.batched.agreement import cpu_agreement
+from grab_suite.observables import presets
+
+TASK = "stabilize_constant_noslip"
+
+
+@pytest.fixture(scope="module")
+def groups():
+    return grasp_groups("all", TASK, split="validation")
+
+
+def _one_per_object(groups):
+    chosen, seen = [], set()
+    for group in groups:
+        if group.key[1] not in seen:
+            seen.add(group.key[1])
+            chosen.append(group)
+    return chosen
+
+
+@pytest.fixture(scope="module")
+def agreement(groups):
+    return cpu_agreement(_one_per_object(groups), action_std=0.02, seed=0)
+
+
+def test_groups_hold_the_cpu_suites_reset_states(groups):
+    episodes = [e.id for g in groups for e in g.episodes]
+    assert len(episodes) == len(set(episodes)) == 81  # every usable validation episode
+    for group in groups:
+        assert {(e.subject, e.object_name) for e in group.episodes} == {group.key}
+        assert group.episode_ids == tuple(e.id for e in group.episodes)
+        for start in group.starts:
+            assert start.qvel.shape == (group.model.nv,)
+            assert np.all(start.qvel == 0)
+            assert len(start.wrist_positions) == len(start.wrist_quaternions) > 1
+            # The reset pose is the trajectory's first sample.
+            assert np.array_equal(start.mocap_pos[group.layout.mocap_id], start.wrist_positions[0])
+
+
+def test_batched_follows_the_cpu_suite(agreement):
+    """Same episodes and actions: ends, observations and metrics (float32 against float64)."""
+    assert len(agreement.episode_ids) >= 15
+    assert agreement.termination_agreement >= 0.95
+    summary = agreement.summary()
+    assert summary["duration_error_s_max"] < 1e-9  # same end step, same clock
+    early = {k: np.percentile(v, 99) for k, v in agreement.early_errors.items()}
+    worst = {k: v.max() for k, v in agreement.early_errors.items()}
+    # Over the first 10 control steps, as 99th percentiles (contacts that are
+    # made or broken one step apart give rare large errors; see docs/batched.md).
+    assert worst["segment_lengths"] < 1e-6 and worst["joint_forces"] < 1e-6
+    assert early["joint_angles"] < 1e-2  # rad
+    assert early["joint_velocities"] < 0.3  # rad/s
+    assert early["wrist_linear_velocity"] < 2e-3  # m/s
+    assert early["wrist_angular_velocity"] < 0.15  # rad/s
+    assert early["contact_position"] < 1e-4  # m
+    assert early["contact_normal_force"] < 0.05  # N
+    assert summary["grip_force_relative_error_median"] < 0.02
+
+
+def test_resets_leave_the_other_worlds_alone_and_runs_repeat(groups):
+    group = max(groups, key=len)
+    rng = np.random.default_rng(3)
+    actions = rng.normal(0.0, 0.05, (60, 20)).astype(np.float32)
+    together = BatchedGraspEnv(group, 3, seed=5)
+    again = BatchedGraspEnv(group, 3, seed=5)
+    alone = BatchedGraspEnv(group, 1, seed=5)
+    starts = np.array([0, 1, len(group) - 1])
+    first = together.reset(starts)
+    assert torch.equal(first, again.reset(starts))
+    assert torch.equal(first[1], alone.reset(starts[1:2])[0])
+    resets = 0
+    for k in range(60):
+        step = together.step(np.repeat(actions[k][None], 3, axis=0))
+        repeat = again.step(np.repeat(actions[k][None], 3, axis=0))
+        assert torch.equal(step.observation, repeat.observation)
+        assert torch.equal(step.reward, repeat.reward)
+        assert step.metrics == repeat.metrics
+        resets += sum(m["world"] != 1 for m in step.metrics)
+        lone = alone.step(actions[k][None])
+        # World 1 is the lone world bit for bit, however the others reset.
+        assert torch.equal(step.final_observation[1], lone.final_observation[0])
+        if bool(lone.ended[0]):
+            break
+    assert resets >= 1  # the other worlds did reset meanwhile
+
+
+def test_an_episode_reports_the_cpu_tasks_metrics(groups):
+    group = groups[0]
+    env = BatchedGraspEnv(group, 2, seed=0)
+    env.reset(np.array([0, 0]))
+    ended = []
+    while not ended:
+        step = env.step(np.zeros((2, 20), dtype=np.float32))
+        assert torch.all(step.reward == 1.0)  # Eq. 3.16
+        ended = step.metrics
+    assert {m["world"] for m in ended} == {0, 1}  # same episode, same actions, same end
+    first, second = ended
+    assert {k: v for k, v in first.items() if k != "world"} == {
+        k: v for k, v in second.items() if k != "world"
+    }
+    assert first["episode_id"] == group.episode_ids[0]
+    assert not first["physics_diverged"] and not first["overflow"]
+    duration = group.starts[0].duration
+    assert first["relative_duration"] == pytest.approx(
+        min(1.0, first["stable_duration_s"] / duration)
+    )
+    assert step.terminated.any() or step.truncated.all()
+    assert torch.all(step.discount[step.terminated] == 0)
+
+
+def test_a_diverged_world_ends_flagged_and_the_others_go_on(groups):
+    group = max(groups, key=len)
+    env = BatchedGraspEnv(group, 2, seed=0)
+    env.reset(np.array([0, 0]))
+    env.step(np.zeros((2, 20), dtype=np.float32))
+    wp = pytest.importorskip("warp")
+    wp.to_torch(env.data.qvel)[0, 0] = math.nan  # the state a blown-up solve leaves
+    step = env.step(np.zeros((2, 20), dtype=np.float32))
+    assert bool(step.terminated[0]) and float(step.reward[0]) == 0.0
+    (metrics,) = [m for m in step.metrics if m["world"] == 0]
+    assert metrics["physics_diverged"]
+    assert float(step.reward[1]) == 1.0 and not bool(step.terminated[1])
+    assert torch.isfinite(step.observation).all()  # world 0 restarted from its reset state
+
+
+def test_bad_input_is_refused_with_its_name(groups):
+    group = groups[0]
+    with pytest.raises(ValueError, match="num_worlds"):
+        BatchedGraspEnv(group, 0)
+    env = BatchedGraspEnv(group, 2)
+    env.reset()
+    with pytest.raises(ValueError, match=r"shape \(2, 20\)"):
+        env.step(np.zeros((2, 19)))
+    bad = np.zeros((2, 20))
+    bad[1, 3] = math.inf
+    with pytest.raises(ValueError, match=r"worlds \[1\]"):
+        env.step(bad)
+    with pytest.raises(ValueError, match="episode indices"):
+        env.reset(np.array([0, len(group)]))
+    slip = grasp_groups(group.key[1], "stabilize_constant", split="validation")[0]
+    with pytest.raises(ValueError, match="slip branch"):
+        BatchedGraspEnv(slip, 1)
+
+
+def test_observation_layout_is_the_presets(groups):
+    env = BatchedGraspEnv(groups[0], 1)
+    observation = env.reset(np.array([0]))
+    assert observation.shape == (1, env.observation_size) == (1, 146)
+    assert observation.dtype == torch.float32
+    lengths = observation[0, : presets.SIZES["segment_lengths"]].numpy()
+    assert np.allclose(lengths, groups[0].layout.segment_lengths)
