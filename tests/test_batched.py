@@ -34,6 +34,16 @@ def agreement(groups):
     return cpu_agreement(_one_per_object(groups), action_std=0.02, seed=0)
 
 
+@pytest.fixture(scope="module")
+def slip_groups():
+    return grasp_groups("all", "stabilize_constant", split="validation")
+
+
+@pytest.fixture(scope="module")
+def slip_agreement(slip_groups):
+    return cpu_agreement(_one_per_object(slip_groups), action_std=0.05, seed=1)
+
+
 def test_groups_hold_the_cpu_suites_reset_states(groups):
     episodes = [e.id for g in groups for e in g.episodes]
     assert len(episodes) == len(set(episodes)) == 81  # every usable validation episode
@@ -68,8 +78,21 @@ def test_batched_follows_the_cpu_suite(agreement):
     assert summary["grip_force_relative_error_median"] < 0.02
 
 
-def test_resets_leave_the_other_worlds_alone_and_runs_repeat(groups):
-    group = max(groups, key=len)
+def test_slip_predictions_follow_the_cpu_suites_branch(slip_agreement):
+    """The full preset's slip branch (``fast``: every 4th step, twice the timestep)."""
+    cpu, batched = slip_agreement.slip_predictions
+    assert len(batched) == len(cpu)
+    assert len(cpu) >= 2000  # segment-steps (15 per control step)
+    assert (cpu < 1).mean() > 0.01  # slip is predicted often enough to compare
+    assert slip_agreement.slip_agreement >= 0.98
+    assert slip_agreement.termination_agreement >= 0.95
+    summary = slip_agreement.summary()
+    assert summary["slip_time_error_s_mean"] < 0.005  # the branch's 2 ms period, rounded
+
+
+@pytest.mark.parametrize("task", ["noslip", "slip"])
+def test_resets_leave_the_other_worlds_alone_and_runs_repeat(task, groups, slip_groups):
+    group = max(groups if task == "noslip" else slip_groups, key=len)
     rng = np.random.default_rng(3)
     actions = rng.normal(0.0, 0.05, (60, 20)).astype(np.float32)
     together = BatchedGraspEnv(group, 3, seed=5)
@@ -148,9 +171,17 @@ def test_bad_input_is_refused_with_its_name(groups):
         env.step(bad)
     with pytest.raises(ValueError, match="episode indices"):
         env.reset(np.array([0, len(group)]))
-    slip = grasp_groups(group.key[1], "stabilize_constant", split="validation")[0]
-    with pytest.raises(ValueError, match="slip branch"):
-        BatchedGraspEnv(slip, 1)
+    episodes = list(group.episodes)
+    tactile = grasp_groups(
+        group.key[1], "stabilize_constant", episodes=episodes, slip_detector="tactile"
+    )[0]
+    with pytest.raises(ValueError, match="thesis detector"):
+        BatchedGraspEnv(tactile, 1)
+    plus = grasp_groups(
+        group.key[1], "stabilize_constant", episodes=episodes, observation_settings="full_plus"
+    )[0]
+    with pytest.raises(ValueError, match="full, no_slip, proprio_only"):
+        BatchedGraspEnv(plus, 1)
 
 
 def test_observation_layout_is_the_presets(groups):

@@ -14,6 +14,7 @@ the tests hold them to).
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -36,6 +37,9 @@ class Agreement:
       early_errors: The same over the first ``early_steps`` control steps.
       early_steps: How many steps ``early_errors`` covers.
       cpu_metrics, batched_metrics: Each episode's ``episode_metrics``.
+      slip_predictions: The compared slip predictions (CPU, batched), each
+        (K,) normalised times; None without them.
+      horizon_s: The slip horizon (s) the times are normalised by.
     """
 
     episode_ids: tuple[str, ...]
@@ -46,6 +50,19 @@ class Agreement:
     early_steps: int
     cpu_metrics: tuple[dict, ...]
     batched_metrics: tuple[dict, ...]
+    slip_predictions: tuple[np.ndarray, np.ndarray] | None = None
+    horizon_s: float = 0.1
+
+    @property
+    def slip_agreement(self) -> float:
+        """Share of compared segment-steps where both predict slip within the horizon, or neither.
+
+        NaN for a preset without the slip prediction.
+        """
+        pairs = self.slip_predictions
+        if pairs is None or not len(pairs[0]):
+            return math.nan
+        return float(np.mean((pairs[0] < 1.0) == (pairs[1] < 1.0)))
 
     @property
     def termination_agreement(self) -> float:
@@ -75,6 +92,15 @@ class Agreement:
         ]
         out["grip_force_relative_error_median"] = float(np.median(relative)) if relative else 0.0
         out["grip_force_relative_error_max"] = float(max(relative, default=0.0))
+        if self.slip_predictions is not None:
+            cpu, batched = self.slip_predictions
+            out["slip_agreement"] = self.slip_agreement
+            both = (cpu < 1.0) & (batched < 1.0)
+            out["slip_time_error_s_mean"] = (
+                float(np.mean(np.abs(cpu[both] - batched[both]))) * self.horizon_s
+                if both.any()
+                else 0.0
+            )
         return out
 
 
@@ -112,6 +138,8 @@ def cpu_agreement(
     ids, cpu_steps, batched_steps, cpu_metrics, batched_metrics = [], [], [], [], []
     errors: dict[str, list[np.ndarray]] = {}
     early: dict[str, list[np.ndarray]] = {}
+    slip_cpu: list[np.ndarray] = []
+    slip_batched: list[np.ndarray] = []
     for group in groups:
         settings = group.observation_settings
         slices = _group_slices(settings)
@@ -157,6 +185,10 @@ def cpu_agreement(
         for w, (observations, actions) in enumerate(references):
             n = min(len(seen[w]), len(observations))
             difference = np.abs(np.array(seen[w][:n]) - observations[:n])
+            if "slip_prediction" in slices:
+                columns = slices["slip_prediction"]
+                slip_cpu.append(observations[:n, columns].ravel())
+                slip_batched.append(np.array(seen[w][:n])[:, columns].ravel())
             for name, columns in slices.items():
                 errors.setdefault(name, []).append(difference[:, columns].ravel())
                 early.setdefault(name, []).append(difference[: early_steps + 1, columns].ravel())
@@ -173,4 +205,8 @@ def cpu_agreement(
         early_steps=early_steps,
         cpu_metrics=tuple(cpu_metrics),
         batched_metrics=tuple(batched_metrics),
+        slip_predictions=(
+            (np.concatenate(slip_cpu), np.concatenate(slip_batched)) if slip_cpu else None
+        ),
+        horizon_s=groups[0].config.slip_horizon * groups[0].model.opt.timestep,
     )

@@ -53,8 +53,9 @@ except ImportError as error:  # the optional extra
 
 __all__ = ["SUPPORTED_PRESETS", "BatchedGraspEnv", "BatchedStep"]
 
-# Presets whose observation needs no slip branch (the branch is a later stage).
-SUPPORTED_PRESETS = ("no_slip", "proprio_only")
+# The observation presets the batched backend makes (``full``'s slip prediction
+# by ``grab_suite.batched.branch``); ``full_plus`` needs the branch's grasp-loss test.
+SUPPORTED_PRESETS = ("full", "no_slip", "proprio_only")
 # MuJoCo's bound on a sound state (mjMAXVAL in engine_forward.c's mj_checkPos,
 # mj_checkVel, mj_checkAcc): beyond it, or non-finite, C MuJoCo warns
 # (mjWARN_BADQPOS/QVEL/QACC) and the CPU task ends the episode as diverged.
@@ -185,8 +186,12 @@ class BatchedGraspEnv:
         if preset not in SUPPORTED_PRESETS:
             raise ValueError(
                 f"the batched backend observes the {', '.join(SUPPORTED_PRESETS)} presets, not "
-                f"{preset or settings!r}: their slip branch runs on the CPU suite only"
+                f"{preset or settings!r}"
             )
+        if settings.slip_prediction.enabled:
+            from grab_suite.batched.branch import check_prediction
+
+            check_prediction(group)  # before any device work
         self._group = group
         self._settings = settings
         self._num_worlds = num_worlds
@@ -279,6 +284,23 @@ class BatchedGraspEnv:
         self._lost_at = torch.full((b,), math.nan, dtype=torch.float64, device=self._torch_device)
         self._diverged = torch.zeros(b, dtype=torch.bool, device=self._torch_device)
         self._overflowed = torch.zeros(b, dtype=torch.bool, device=self._torch_device)
+        self._branch = None
+        if settings.slip_prediction.enabled:
+            from grab_suite.batched.branch import SlipBranch
+
+            with self._scope():
+                self._branch = SlipBranch(
+                    group,
+                    self._d,
+                    (
+                        self._wrist_pos,
+                        self._wrist_quat,
+                        self._length,
+                        self._episode_wp,
+                        self._index_wp,
+                    ),
+                    self._torch_device,
+                )
         self._observation_size = sum(
             obs_presets.SIZES[g] for g, spec in settings._asdict().items() if spec.enabled
         )
@@ -392,7 +414,7 @@ class BatchedGraspEnv:
             metrics = self._metrics(ended, time)
             final = observation.clone()
             self._start(ended, self._to_device(self._draw(int(ended.sum())), torch.long))
-            observation = torch.where(ended[:, None], self._observe(), observation)
+            observation = torch.where(ended[:, None], self._observe(ended), observation)
         return BatchedStep(
             observation=observation,
             reward=reward,
@@ -476,6 +498,8 @@ class BatchedGraspEnv:
                 inputs=[self._d.sensordata, self._acc_columns],
                 outputs=[kept],
             )
+            if self._branch is not None:
+                self._branch.start(worlds)
         self._acc[worlds] = wp.to_torch(kept)[worlds]
 
     def _physics_step(self) -> None:
@@ -507,6 +531,8 @@ class BatchedGraspEnv:
                     wp.copy(self._cvel_before, d.cvel)
                     wp.copy(self._cdof_dot_before, d.cdof_dot)
                 mjw.step1(m, d)
+                if self._branch is not None:
+                    self._branch.after_physics_step()
 
     def _check_divergence(self) -> torch.Tensor:
         v = self._views
@@ -564,7 +590,12 @@ class BatchedGraspEnv:
             )
         return self._force.clone()
 
-    def _observe(self) -> torch.Tensor:
+    def _observe(self, worlds: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, D) the observation; ``worlds`` (a mask, default all): where it is taken.
+
+        The slip prediction is made (or carried) only for ``worlds``; the
+        other values are read for every world.
+        """
         v, layout = self._views, self._layout
         b = self._num_worlds
         readings = self._acc[:, self._reading_index]  # (B, 15, 10)
@@ -582,6 +613,11 @@ class BatchedGraspEnv:
             "contact_position": torch.where(found[..., None], local, 0.0).reshape(b, -1),
             "contact_normal_force": torch.where(found, readings[..., 1], 0.0),
         }
+        if self._branch is not None:
+            if worlds is None:
+                worlds = torch.ones(b, dtype=torch.bool, device=self._torch_device)
+            with self._scope():
+                groups["slip_prediction"] = self._branch.predict(worlds, self._index)
         parts = [groups[g] for g, spec in self._settings._asdict().items() if spec.enabled]
         return torch.cat(parts, dim=1)
 

@@ -20,7 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from grab_suite.data import Episode
-from grab_suite.tasks.config import GraspLoss
+from grab_suite.tasks.config import GraspLoss, TaskConfig
 from grab_suite.tasks.grasp_stability import ReplayLayout, ReplayStart
 
 __all__ = ["GraspGroup", "grasp_groups", "group_arrays"]
@@ -43,6 +43,7 @@ class GraspGroup:
       control_substeps: Physics steps per control step.
       observation_settings: The task's observation preset (``presets.ObservationSettings``).
       task_kwargs: The ``suite.load`` task options the group was made with.
+      config: The task's whole ``TaskConfig`` (slip horizon, detector, prediction).
     """
 
     key: tuple[str, str]
@@ -57,6 +58,7 @@ class GraspGroup:
     control_substeps: int
     observation_settings: Any
     task_kwargs: Mapping[str, Any]
+    config: TaskConfig
 
     @property
     def episode_ids(self) -> tuple[str, ...]:
@@ -129,6 +131,7 @@ def grasp_groups(
                 control_substeps=config.control_substeps,
                 observation_settings=config.observations,
                 task_kwargs=dict(task_kwargs),
+                config=config,
             )
         )
     bar.close()
