@@ -611,7 +611,15 @@ def _config_item(text: str) -> tuple[str, object]:
 
 
 # The train flags that choose a run's task and config (RunSpec fields); defaults in RunSpec.
-_SPEC_FLAGS = ("config", "domain", "task", "action_space", "slip_horizon", "slip_prediction")
+_SPEC_FLAGS = (
+    "config",
+    "domain",
+    "task",
+    "action_space",
+    "slip_horizon",
+    "slip_prediction",
+    "backend",
+)
 
 
 def _flag(name: str, value: object) -> str:
@@ -644,6 +652,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
             **given,
         )
     overrides = dict(args.set)
+    if args.num_envs is not None:
+        if overrides.setdefault("num_envs", args.num_envs) != args.num_envs:
+            raise ValueError(
+                f"--num-envs {args.num_envs} and --set num_envs={overrides['num_envs']} "
+                "disagree; give one"
+            )
     seed = overrides.pop("seed", args.seed)
     if args.seed is not None and seed != args.seed:
         raise ValueError(f"--seed {args.seed} and --set seed={seed} disagree; give one")
@@ -658,6 +672,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         seed=seed,
         validation=_validation_settings(args, args.resume),
         reference_from=args.eval_reference,
+        device=args.device,
         **overrides,
     )
     print(f"run: {path}")
@@ -959,6 +974,25 @@ def _parser() -> argparse.ArgumentParser:
         help="total batches (default: the config's, or a resumed run's own)",
     )
     p.add_argument("--workers", type=_positive, default=1, help="Ray rollout workers (1: local)")
+    p.add_argument(
+        "--backend",
+        default=None,
+        choices=("cpu", "warp"),
+        help="collect on the CPU suite (default) or on MuJoCo Warp, many worlds at once "
+        "(the warp extra; docs/batched.md)",
+    )
+    p.add_argument(
+        "--device",
+        default="cpu",
+        help="the warp backend's Warp device: cpu (default), cuda or cuda:N",
+    )
+    p.add_argument(
+        "--num-envs",
+        type=_positive,
+        default=None,
+        metavar="B",
+        help="environments (worlds with --backend warp) per batch: --set num_envs=B",
+    )
     p.add_argument(
         "--branch-threads",
         type=_positive,

@@ -56,6 +56,7 @@ from grab_suite.wrappers import FingerGripAction, ReflexGripAction
 
 __all__ = [
     "ACTION_SPACES",
+    "BACKENDS",
     "VALIDATION_SCORES",
     "RunSpec",
     "ValidationEvaluator",
@@ -75,6 +76,7 @@ __all__ = [
 ]
 
 ACTION_SPACES = ("grip", "reflex_grip", "joint")
+BACKENDS = ("cpu", "warp")
 _RUN_FILE = "run.json"
 _VALIDATION_FILE = "validation.json"
 # What best.pt is chosen by (the column val_score copies): the mean stable
@@ -100,6 +102,10 @@ class RunSpec:
       slip_prediction: The task's ``slip_prediction`` preset (``TaskConfig``).
         A run file without it was trained before the presets existed, with
         what is now ``exact``, and loads so.
+      backend: Where the experience is collected: ``cpu`` (the suite's
+        composer environments) or ``warp`` (``grab_suite.batched``: many
+        worlds at once on MuJoCo Warp, a GPU or Warp's CPU device). The
+        policy and its evaluation are the same for both.
     """
 
     domain: str = "all"
@@ -111,9 +117,12 @@ class RunSpec:
     config: str = "improved"
     slip_branch: str = "exact"
     slip_prediction: str = "fast"
+    backend: str = "cpu"
 
     def __post_init__(self) -> None:
         resolve_prediction(self.slip_prediction)  # ValueError naming the presets
+        if self.backend not in BACKENDS:
+            raise ValueError(f"unknown backend {self.backend!r}; valid: {', '.join(BACKENDS)}")
         if self.action_space not in ACTION_SPACES:
             raise ValueError(
                 f"unknown action_space {self.action_space!r}; valid: {', '.join(ACTION_SPACES)}"
@@ -469,6 +478,7 @@ def train_run(
     seed: int | None = None,
     validation: ValidationSettings | None = None,
     reference_from: str | os.PathLike[str] | None = None,
+    device: str = "cpu",
     **config_overrides: Any,
 ) -> Path:
     """Trains PPO on a run's task; returns the run directory.
@@ -498,6 +508,9 @@ def train_run(
       reference_from: Another run scored on the same validation episodes, whose
         baseline and sweep (a function of the episodes alone) this run reuses
         instead of replaying them again.
+      device: The Warp device of the ``warp`` backend (``cpu``, ``cuda``); the
+        runs of one device repeat bit for bit, those of two devices differ in
+        round-off.
       config_overrides: More ``PPOConfig`` fields.
 
     Raises:
@@ -569,7 +582,12 @@ def train_run(
         )
     fileio.write_json(out / _VALIDATION_FILE, description)
     factory = functools.partial(make_env, spec)
-    collector = make_collector(factory, config, workers, ray_address, branch_threads=branch_threads)
+    if spec.backend == "warp":
+        collector = _batched_collector(spec, config, device, progress)
+    else:
+        collector = make_collector(
+            factory, config, workers, ray_address, branch_threads=branch_threads
+        )
     try:
         return ppo_train(
             None,
@@ -584,6 +602,32 @@ def train_run(
         )
     finally:
         collector.close()
+
+
+def _batched_collector(spec: RunSpec, config: Any, device: str, progress: bool) -> Any:
+    """The ``warp`` backend's collector of a run (``grab_suite.batched``)."""
+    from grab_suite.batched import grasp_groups
+    from grab_suite.batched.collector import BatchedCollector
+
+    if spec.action_space not in ("grip", "joint"):
+        raise ValueError(
+            f"the warp backend trains grip or joint actions, not {spec.action_space!r}"
+        )
+    if spec.slip_branch != "exact":
+        raise ValueError(f"the warp backend makes the exact slip branch, not {spec.slip_branch!r}")
+    groups = grasp_groups(
+        spec.domain,
+        spec.task,
+        split=spec.split,
+        progress=progress,
+        action_mode=spec.action_mode,
+        slip_horizon=spec.slip_horizon,
+        slip_prediction=spec.slip_prediction,
+    )
+    environment_spec = acme.make_environment_spec(make_env(spec))
+    return BatchedCollector(
+        groups, config, environment_spec, action_space=spec.action_space, device=device
+    )
 
 
 def _make_policy_actor(

@@ -191,3 +191,53 @@ def test_observation_layout_is_the_presets(groups):
     assert observation.dtype == torch.float32
     lengths = observation[0, : presets.SIZES["segment_lengths"]].numpy()
     assert np.allclose(lengths, groups[0].layout.segment_lengths)
+
+
+def test_observations_reach_the_policy_in_the_cpu_suites_order(slip_groups):
+    from grab_suite import suite
+    from grab_suite.agents.ppo import get_config, make_networks
+    from grab_suite.batched.collector import observation_order
+
+    group = slip_groups[0]
+    cpu = suite.load(group.key[1], group.task, task_kwargs={"episodes": list(group.episodes)})
+    observation = cpu.reset().observation
+    import acme
+
+    networks = make_networks(acme.make_environment_spec(cpu), get_config("improved"))
+    settings = group.observation_settings
+    flat = presets.flatten(observation, settings)[observation_order(settings)]
+    assert np.array_equal(networks.flatten(observation).numpy(), flat.astype(np.float32))
+
+
+TINY = {"batch_size": 128, "num_envs": 4, "num_minibatches": 2, "num_epochs": 1}
+
+
+@pytest.mark.slow
+def test_warp_training_repeats_resumes_exactly_and_evaluates_on_the_cpu_suite(tmp_path):
+    from grab_suite.agents.ppo.training import load_policy, read_metrics
+    from grab_suite.runs import RunSpec, ValidationSettings, make_env, train_run
+
+    spec = RunSpec(
+        domain="sphere_large", task="stabilize_constant", action_space="grip", backend="warp"
+    )
+    off = ValidationSettings(every=0)
+    once = train_run(tmp_path / "a", spec, num_batches=2, progress=False, validation=off, **TINY)
+    train_run(tmp_path / "b", spec, num_batches=1, progress=False, validation=off, **TINY)
+    train_run(tmp_path / "b", spec, num_batches=2, progress=False, resume=True, **TINY)
+    timing = {"collect_time_s", "learning_time_s", "steps_per_s"}
+    first, resumed = (read_metrics(run / "metrics.csv") for run in (once, tmp_path / "b"))
+    assert len(first) == len(resumed) == 2
+    for a, b in zip(first, resumed):
+        keys = sorted(set(a) - timing)
+        assert keys == sorted(set(b) - timing)
+        assert np.array_equal([a[k] for k in keys], [b[k] for k in keys], equal_nan=True)
+    assert first[0]["episodes"] + first[1]["episodes"] > 0
+    a = torch.load(once / "checkpoints" / "latest.pt", weights_only=True)["learner"]["networks"]
+    b = torch.load(tmp_path / "b" / "checkpoints" / "latest.pt", weights_only=True)["learner"]
+    assert all(torch.equal(a[k], b["networks"][k]) for k in a)
+    # The policy is the CPU suite's: it acts on a CPU environment as it is.
+    networks, _ = load_policy(once)
+    env = make_env(spec, split="validation")
+    observation = networks.flatten(env.reset().observation)
+    action = networks.to_env_action(networks.action_mean(observation[None]))[0]
+    assert action.shape == (5,) and env.step(action).reward == 1.0

@@ -79,6 +79,7 @@ class BatchedStep:
       final_observation: (B, D) the last observation of the ended episodes
         (equal to ``observation`` where none ended).
       metrics: The ended episodes' ``episode_metrics``, each with its ``world``.
+      diverged: (B,) the episode ended on a physics divergence (``terminated`` too).
     """
 
     observation: torch.Tensor
@@ -88,6 +89,7 @@ class BatchedStep:
     truncated: torch.Tensor
     final_observation: torch.Tensor
     metrics: tuple[dict[str, Any], ...]
+    diverged: torch.Tensor
 
     @property
     def ended(self) -> torch.Tensor:
@@ -334,6 +336,15 @@ class BatchedGraspEnv:
         return self._episode.cpu().numpy().astype(int)
 
     @property
+    def initial_joint_forces(self) -> torch.Tensor:
+        """(B, 20) each world's episode's initial joint forces (the baseline's commands)."""
+        return self._joint_forces[self._episode]
+
+    def reseed(self, seed: int) -> None:
+        """Reseeds the episode draws (the next ``reset()`` without episodes, and the resets)."""
+        self._rng = np.random.default_rng(seed)
+
+    @property
     def model(self) -> Any:
         """The Warp model (``mujoco_warp.Model``)."""
         return self._m
@@ -423,6 +434,7 @@ class BatchedGraspEnv:
             truncated=truncated,
             final_observation=final,
             metrics=metrics,
+            diverged=diverged,
         )
 
     # -- internals ------------------------------------------------------------
