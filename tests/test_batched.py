@@ -241,3 +241,17 @@ def test_warp_training_repeats_resumes_exactly_and_evaluates_on_the_cpu_suite(tm
     observation = networks.flatten(env.reset().observation)
     action = networks.to_env_action(networks.action_mean(observation[None]))[0]
     assert action.shape == (5,) and env.step(action).reward == 1.0
+
+
+def test_captured_graphs_give_the_same_numbers(slip_groups):
+    """The GPU path (physics, grip force and slip branch replayed as graphs), on the CPU."""
+    group = max(slip_groups, key=len)
+    plain = BatchedGraspEnv(group, 3, seed=2, capture=False)
+    captured = BatchedGraspEnv(group, 3, seed=2, capture=True)
+    assert torch.equal(plain.reset(), captured.reset())
+    rng = np.random.default_rng(0)
+    for _ in range(25):
+        action = rng.normal(0.0, 0.05, (3, 20))
+        a, b = plain.step(action), captured.step(action)
+        assert torch.equal(a.observation, b.observation)
+        assert torch.equal(a.reward, b.reward) and a.metrics == b.metrics

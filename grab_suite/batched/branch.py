@@ -24,6 +24,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -130,6 +131,7 @@ class SlipBranch:
       trajectories: The env's device arrays: wrist positions and quaternions,
         trajectory lengths, each world's episode and wrist index.
       torch_device: Where the times are computed.
+      graphs: Runs the rollout as a captured graph (``env.Graphs``; None: plainly).
     """
 
     def __init__(
@@ -138,6 +140,7 @@ class SlipBranch:
         live: mjw.Data,
         trajectories: tuple[wp.array, wp.array, wp.array, wp.array, wp.array],
         torch_device: torch.device,
+        graphs: Any = None,
     ) -> None:
         check_prediction(group)
         config = group.config
@@ -184,6 +187,7 @@ class SlipBranch:
             (nworld, self._segments), dtype=torch.float64, device=torch_device
         )
         self.rollouts = 0  # branch rollouts made (every world's at once)
+        self._graphs = graphs
 
     @property
     def segments(self) -> int:
@@ -243,6 +247,20 @@ class SlipBranch:
 
     def _branch_steps(self) -> torch.Tensor:
         """(B, N) physics steps to the first detected slip in each world's branch (H: none)."""
+        if self._graphs is None:
+            self._rollout()
+        else:
+            self._graphs.run("slip_branch", self._rollout)
+        self.rollouts += 1
+        first = self._first_flags(self._rows)
+        return torch.where(
+            first < self._steps,
+            torch.clamp(first.to(torch.float64) * self._factor, max=float(self._horizon)),
+            float(self._horizon),
+        )
+
+    def _rollout(self) -> None:
+        """Copies every world's present state into the branch and rolls it out."""
         live, branch = self._live, self._d
         for name in ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "time", "cvel", "cdof_dot"):
             wp.copy(getattr(branch, name), getattr(live, name))
@@ -265,13 +283,6 @@ class SlipBranch:
                 inputs=[branch.sensordata, self._columns, k],
                 outputs=[self._rows_wp],
             )
-        self.rollouts += 1
-        first = self._first_flags(self._rows)
-        return torch.where(
-            first < self._steps,
-            torch.clamp(first.to(torch.float64) * self._factor, max=float(self._horizon)),
-            float(self._horizon),
-        )
 
     def _first_flags(self, rows: torch.Tensor) -> torch.Tensor:
         """(B, N) the first branch row the thesis detector flags (``steps``: none).

@@ -133,6 +133,11 @@ class BatchedCollector:
     def torch_device(self) -> torch.device:
         return self._torch_device
 
+    @property
+    def groups_per_batch(self) -> int:
+        """Grasp groups a batch's worlds are spread over."""
+        return self._per_batch
+
     def _env(self, group: int, worlds: int) -> BatchedGraspEnv:
         key = (group, worlds)
         env = self._envs.get(key)

@@ -155,6 +155,36 @@ def _grip_force(
         wp.atomic_add(total, world, efc_force[world, address])
 
 
+class Graphs:
+    """Runs a named block of Warp work as a captured graph after its first plain run.
+
+    The first run compiles the block's kernels (a capture cannot); the second
+    records it and every later one replays the recording (``wp.capture_launch``),
+    which saves the launch overhead of the block's hundreds of kernels on a GPU.
+    A block must launch the same kernels on the same arrays every time.
+    """
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self._graphs: dict[str, Any] = {}
+        self._compiled: set[str] = set()
+
+    def run(self, name: str, block: Any) -> None:
+        if not self.enabled:
+            block()
+            return
+        graph = self._graphs.get(name)
+        if graph is None and name not in self._compiled:
+            self._compiled.add(name)
+            block()
+            return
+        if graph is None:
+            with wp.ScopedCapture() as capture:
+                block()
+            graph = self._graphs[name] = capture.graph
+        wp.capture_launch(graph)
+
+
 class BatchedGraspEnv:
     """B worlds of one grasp group, stepped together (see the module docstring).
 
@@ -167,6 +197,9 @@ class BatchedGraspEnv:
         (default: four times the largest any episode's reset state has, at
         least 64 and 256). A world that overflows them ends its episode as
         diverged, with ``overflow`` in its metrics.
+      capture: Replay the physics step, the grip-force solve and the slip
+        branch as captured graphs (``Graphs``; the same numbers, bit for bit).
+        Default: on a GPU.
     """
 
     def __init__(
@@ -178,6 +211,7 @@ class BatchedGraspEnv:
         seed: int = 0,
         nconmax: int | None = None,
         njmax: int | None = None,
+        capture: bool | None = None,
     ) -> None:
         if type(num_worlds) is not int or num_worlds < 1:
             raise ValueError(f"num_worlds must be an integer >= 1, got {num_worlds!r}")
@@ -200,7 +234,8 @@ class BatchedGraspEnv:
         self._rng = np.random.default_rng(seed)
         wp.init()
         self._device = wp.get_device(device)
-        self._torch_device = wp.device_to_torch(self._device)
+        self._torch_device = torch.device(wp.device_to_torch(self._device))
+        self._graphs = Graphs(self._device.is_cuda if capture is None else bool(capture))
         model = group.model
         arrays = group_arrays(group)
         self._host = arrays
@@ -302,6 +337,7 @@ class BatchedGraspEnv:
                         self._index_wp,
                     ),
                     self._torch_device,
+                    self._graphs,
                 )
         self._observation_size = sum(
             obs_presets.SIZES[g] for g, spec in settings._asdict().items() if spec.enabled
@@ -515,36 +551,39 @@ class BatchedGraspEnv:
         self._acc[worlds] = wp.to_torch(kept)[worlds]
 
     def _physics_step(self) -> None:
-        m, d = self._m, self._d
         with self._scope():
-            substeps = self._group.control_substeps
-            for substep in range(substeps):
-                wp.launch(
-                    _move_wrist,
-                    dim=self._num_worlds,
-                    inputs=[
-                        self._wrist_pos,
-                        self._wrist_quat,
-                        self._length,
-                        self._episode_wp,
-                        self._index_wp,
-                        self._group.layout.mocap_id,
-                    ],
-                    outputs=[d.mocap_pos, d.mocap_quat],
-                )
-                mjw.step2(m, d)
-                wp.launch(
-                    _keep_columns,
-                    dim=self._acc_wp.shape,
-                    inputs=[d.sensordata, self._acc_columns],
-                    outputs=[self._acc_wp],
-                )
-                if substep == substeps - 1:
-                    wp.copy(self._cvel_before, d.cvel)
-                    wp.copy(self._cdof_dot_before, d.cdof_dot)
-                mjw.step1(m, d)
-                if self._branch is not None:
-                    self._branch.after_physics_step()
+            self._graphs.run("physics", self._physics_block)
+
+    def _physics_block(self) -> None:
+        m, d = self._m, self._d
+        substeps = self._group.control_substeps
+        for substep in range(substeps):
+            wp.launch(
+                _move_wrist,
+                dim=self._num_worlds,
+                inputs=[
+                    self._wrist_pos,
+                    self._wrist_quat,
+                    self._length,
+                    self._episode_wp,
+                    self._index_wp,
+                    self._group.layout.mocap_id,
+                ],
+                outputs=[d.mocap_pos, d.mocap_quat],
+            )
+            mjw.step2(m, d)
+            wp.launch(
+                _keep_columns,
+                dim=self._acc_wp.shape,
+                inputs=[d.sensordata, self._acc_columns],
+                outputs=[self._acc_wp],
+            )
+            if substep == substeps - 1:
+                wp.copy(self._cvel_before, d.cvel)
+                wp.copy(self._cdof_dot_before, d.cdof_dot)
+            mjw.step1(m, d)
+            if self._branch is not None:
+                self._branch.after_physics_step()
 
     def _check_divergence(self) -> torch.Tensor:
         v = self._views
@@ -575,32 +614,35 @@ class BatchedGraspEnv:
 
     def _grip_force(self) -> torch.Tensor:
         """(B,) total hand-object normal force of the present state (N)."""
+        with self._scope():
+            self._graphs.run("grip_force", self._grip_force_block)
+        return self._force.clone()
+
+    def _grip_force_block(self) -> None:
         m, d = self._m, self._d
         iterations = m.opt.noslip_iterations
-        with self._scope():
-            mjw.fwd_actuation(m, d)
-            mjw.fwd_acceleration(m, d)
-            m.opt.noslip_iterations = 0  # normal forces are the same without it
-            try:
-                mjw.solve(m, d)
-            finally:
-                m.opt.noslip_iterations = iterations
-            self._force_wp.zero_()
-            wp.launch(
-                _grip_force,
-                dim=d.naconmax,
-                inputs=[
-                    d.nacon,
-                    d.contact.geom,
-                    d.contact.worldid,
-                    d.contact.efc_address,
-                    d.efc.force,
-                    self._is_hand,
-                    self._is_object,
-                ],
-                outputs=[self._force_wp],
-            )
-        return self._force.clone()
+        mjw.fwd_actuation(m, d)
+        mjw.fwd_acceleration(m, d)
+        m.opt.noslip_iterations = 0  # normal forces are the same without it
+        try:
+            mjw.solve(m, d)
+        finally:
+            m.opt.noslip_iterations = iterations
+        self._force_wp.zero_()
+        wp.launch(
+            _grip_force,
+            dim=d.naconmax,
+            inputs=[
+                d.nacon,
+                d.contact.geom,
+                d.contact.worldid,
+                d.contact.efc_address,
+                d.efc.force,
+                self._is_hand,
+                self._is_object,
+            ],
+            outputs=[self._force_wp],
+        )
 
     def _observe(self, worlds: torch.Tensor | None = None) -> torch.Tensor:
         """(B, D) the observation; ``worlds`` (a mask, default all): where it is taken.
