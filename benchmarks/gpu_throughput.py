@@ -24,7 +24,6 @@ device with smaller B (1, 8, 64 by default).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import tempfile
