@@ -18,7 +18,9 @@ and the thesis's budget of 500 x 16,384 steps at that rate.
 The figures go to stdout as a table and to ``--json``. Sizes whose turn comes
 after ``--budget-s`` seconds are skipped (and listed), so that the script ends
 within about ten minutes on any device. Without a GPU it runs on Warp's CPU
-device with smaller B (1, 8, 64 by default).
+device with smaller B (1, 8, 64 by default). The CPU suite's own rate on the
+same group's episodes (one composer environment, one core) is measured first,
+as the reference.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import sys
 import tempfile
 import time
 
+import numpy as np
 import torch
 
 from grab_suite import fileio
@@ -53,6 +56,23 @@ def _env_rate(group, worlds: int, device: str, steps: int) -> dict[str, float]:
     _synchronize(env.torch_device)
     elapsed = time.perf_counter() - began
     return {"steps_per_s": worlds * steps / elapsed, "seconds": elapsed, "episodes": episodes}
+
+
+def _cpu_suite_rate(group, steps: int) -> float:
+    """Control steps/s of the CPU suite on the group's episodes (one environment)."""
+    from grab_suite import suite
+
+    kwargs = dict(group.task_kwargs, episodes=list(group.episodes), random=0)
+    env = suite.load(group.key[1], group.task, task_kwargs=kwargs)
+    action = np.zeros(env.action_spec().shape)
+    env.reset()
+    for _ in range(3):
+        env.step(action)
+    began = time.perf_counter()
+    for _ in range(steps):
+        if env.step(action).last():
+            env.reset()
+    return steps / (time.perf_counter() - began)
 
 
 def _ppo_rate(groups, worlds: int, device: str, batches: int) -> dict[str, float]:
@@ -139,6 +159,14 @@ def main(argv: list[str] | None = None) -> int:
         "sizes": [],
         "skipped": [],
     }
+    cpu_steps = max(args.steps, 200)
+    results["cpu_suite_steps_per_s"] = {
+        name: _cpu_suite_rate(groups[name][0], cpu_steps) for name in TASKS
+    }
+    print(
+        "CPU suite, one environment on one core: "
+        + ", ".join(f"{k} {v:.0f} steps/s" for k, v in results["cpu_suite_steps_per_s"].items())
+    )
     largest = None
     print(f"| B | no slip steps/s | slip steps/s | slip / no slip |   ({device})")
     print("|---|---|---|---|")

@@ -63,8 +63,9 @@ class BatchedCollector:
       environment_spec: The CPU task's spec (the policy's inputs and outputs).
       action_space: ``joint`` or ``grip`` (``ACTION_SPACES``).
       device: The Warp device.
-      groups_per_batch: Groups a batch's worlds are spread over (default: as
-        many as there are worlds, up to the number of groups).
+      groups_per_batch: Groups a batch's worlds are spread over (default: one
+        per 256 worlds on a GPU, one per world on the CPU device; at most the
+        number of groups).
       grip_scale: ``FingerGripAction``'s scale.
     """
 
@@ -91,7 +92,12 @@ class BatchedCollector:
             raise ValueError("the groups must come from one task with one action mode")
         if action_space == "grip" and groups[0].action_mode != "residual":
             raise ValueError("grip actions need the task's action_mode='residual'")
-        per_batch = groups_per_batch or min(len(groups), config.num_envs)
+        # On a GPU a group's worlds are stepped by one set of kernel launches, so a
+        # batch keeps at least 256 worlds per group; on the CPU device every world
+        # costs alike, and each may have a group of its own.
+        on_gpu = str(device).startswith("cuda")
+        default = max(1, config.num_envs // 256) if on_gpu else config.num_envs
+        per_batch = groups_per_batch or min(len(groups), default)
         if not 1 <= per_batch <= min(len(groups), config.num_envs):
             raise ValueError(
                 f"groups_per_batch must be from 1 to {min(len(groups), config.num_envs)} "
@@ -142,7 +148,9 @@ class BatchedCollector:
         key = (group, worlds)
         env = self._envs.get(key)
         if env is None:
-            env = BatchedGraspEnv(self._groups[group], worlds, device=self._device)
+            env = BatchedGraspEnv(
+                self._groups[group], worlds, device=self._device, record_metrics=False
+            )
             self._envs[key] = env
         return env
 
@@ -196,7 +204,8 @@ class BatchedCollector:
         b_diverged = torch.zeros(n, dtype=torch.bool, device=device)
         running_return = torch.zeros(n, dtype=torch.float64, device=device)
         running_length = torch.zeros(n, dtype=torch.long, device=device)
-        returns, lengths, errors = [], [], 0
+        returns, lengths = [], []
+        errors = torch.zeros((), dtype=torch.long, device=device)  # physics divergences
         obs = torch.cat(observations)[:, self._order]
         slices, start = [], 0
         for env in envs:
@@ -221,7 +230,7 @@ class BatchedCollector:
                 b_diverged[rows] = step.diverged
                 next_obs.append(step.observation)
                 final_obs.append(step.final_observation)
-                errors += sum(m["physics_diverged"] for m in step.metrics)
+                errors += step.diverged.sum()
             obs = torch.cat(next_obs)[:, self._order]
             final = torch.cat(final_obs)[:, self._order]
             ends = b_ends[t]

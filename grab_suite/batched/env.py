@@ -78,7 +78,8 @@ class BatchedStep:
       truncated: (B,) the episode ended at the end of its trajectory.
       final_observation: (B, D) the last observation of the ended episodes
         (equal to ``observation`` where none ended).
-      metrics: The ended episodes' ``episode_metrics``, each with its ``world``.
+      metrics: The ended episodes' ``episode_metrics``, each with its ``world``
+        (none when the environment was made with ``record_metrics=False``).
       diverged: (B,) the episode ended on a physics divergence (``terminated`` too).
     """
 
@@ -200,6 +201,8 @@ class BatchedGraspEnv:
       capture: Replay the physics step, the grip-force solve and the slip
         branch as captured graphs (``Graphs``; the same numbers, bit for bit).
         Default: on a GPU.
+      record_metrics: Give each ended episode's metrics (a dict per episode,
+        made on the host); a trainer that needs none saves that.
     """
 
     def __init__(
@@ -212,6 +215,7 @@ class BatchedGraspEnv:
         nconmax: int | None = None,
         njmax: int | None = None,
         capture: bool | None = None,
+        record_metrics: bool = True,
     ) -> None:
         if type(num_worlds) is not int or num_worlds < 1:
             raise ValueError(f"num_worlds must be an integer >= 1, got {num_worlds!r}")
@@ -229,6 +233,7 @@ class BatchedGraspEnv:
 
             check_prediction(group)  # before any device work
         self._group = group
+        self._record_metrics = record_metrics
         self._settings = settings
         self._num_worlds = num_worlds
         self._rng = np.random.default_rng(seed)
@@ -458,7 +463,8 @@ class BatchedGraspEnv:
         final = observation
         metrics: tuple[dict[str, Any], ...] = ()
         if bool(ended.any()):
-            metrics = self._metrics(ended, time)
+            if self._record_metrics:
+                metrics = self._metrics(ended, time)
             final = observation.clone()
             self._start(ended, self._to_device(self._draw(int(ended.sum())), torch.long))
             observation = torch.where(ended[:, None], self._observe(ended), observation)
