@@ -255,3 +255,31 @@ def test_captured_graphs_give_the_same_numbers(slip_groups):
         a, b = plain.step(action), captured.step(action)
         assert torch.equal(a.observation, b.observation)
         assert torch.equal(a.reward, b.reward) and a.metrics == b.metrics
+
+
+def test_a_collected_batch_keeps_the_local_collectors_conventions():
+    import acme
+
+    from grab_suite.agents.ppo import get_config, make_networks
+    from grab_suite.batched.collector import BatchedCollector
+    from grab_suite.runs import RunSpec, make_env
+
+    spec = RunSpec(domain="sphere_large", task="stabilize_constant_noslip", action_space="grip")
+    groups = grasp_groups("sphere_large", spec.task, split="validation", action_mode="residual")
+    config = get_config("improved", **TINY)
+    environment_spec = acme.make_environment_spec(make_env(spec, split="validation"))
+    collector = BatchedCollector(groups, config, environment_spec, action_space="grip")
+    networks = make_networks(environment_spec, config)
+    batch = collector.collect(networks.variables(), 0)
+    assert batch.observations.shape == (32, 4, 146) and batch.actions.shape == (32, 4, 5)
+    ends = batch.episode_ends
+    assert int(ends.sum()) == len(batch.episode_returns) > 0
+    # The constant reward: an episode's return is its length.
+    assert torch.equal(batch.episode_returns, batch.episode_lengths.to(torch.float64))
+    assert torch.all(batch.rewards == 1.0)
+    inside = ~ends[:-1]
+    assert torch.equal(batch.next_values[:-1][inside], batch.values[1:][inside])
+    again = collector.collect(networks.variables(), 0)
+    assert torch.equal(again.observations, batch.observations)  # (seed, batch) decide a batch
+    other = collector.collect(networks.variables(), 1)
+    assert not torch.equal(other.observations, batch.observations)

@@ -204,7 +204,8 @@ class BatchedCollector:
         b_diverged = torch.zeros(n, dtype=torch.bool, device=device)
         running_return = torch.zeros(n, dtype=torch.float64, device=device)
         running_length = torch.zeros(n, dtype=torch.long, device=device)
-        returns, lengths = [], []
+        b_returns = torch.zeros(horizon, n, dtype=torch.float64, device=device)
+        b_lengths = torch.zeros(horizon, n, dtype=torch.long, device=device)
         errors = torch.zeros((), dtype=torch.long, device=device)  # physics divergences
         obs = torch.cat(observations)[:, self._order]
         slices, start = [], 0
@@ -236,11 +237,9 @@ class BatchedCollector:
             ends = b_ends[t]
             running_return += b_rewards[t].to(torch.float64)
             running_length += 1
-            if bool(ends.any()):
-                returns.append(running_return[ends].cpu())
-                lengths.append(running_length[ends].cpu())
-                running_return[ends] = 0.0
-                running_length[ends] = 0
+            b_returns[t], b_lengths[t] = running_return, running_length
+            running_return = torch.where(ends, 0.0, running_return)
+            running_length = torch.where(ends, 0, running_length)
             # V of the observation the step returned: the last one where an episode
             # ended (a bootstrap on truncation; discount 0 otherwise), else the next.
             b_next[t] = networks.value(torch.where(ends[:, None], final, obs))
@@ -257,8 +256,9 @@ class BatchedCollector:
             discounts=cpu(b_discounts),
             episode_ends=cpu(b_ends),
             next_values=cpu(b_next),
-            episode_returns=torch.cat(returns) if returns else torch.zeros(0, dtype=torch.float64),
-            episode_lengths=torch.cat(lengths) if lengths else torch.zeros(0, dtype=torch.long),
+            # The episodes that ended, in (step, world) order as LocalCollector lists them.
+            episode_returns=cpu(b_returns[b_ends]),
+            episode_lengths=cpu(b_lengths[b_ends]),
             num_physics_errors=int(errors),
         )
 
