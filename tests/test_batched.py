@@ -133,6 +133,10 @@ def test_an_episode_reports_the_cpu_tasks_metrics(groups):
         k: v for k, v in second.items() if k != "world"
     }
     assert first["episode_id"] == group.episode_ids[0]
+    arrays = step.final_metrics  # the same, as (B,) tensors
+    for key in ("stable_duration_s", "relative_duration", "mean_grip_force_N"):
+        assert float(arrays[key][0]) == first[key]
+    assert bool(arrays["held_to_end"][0]) == first["held_to_end"]
     assert not first["physics_diverged"] and not first["overflow"]
     duration = group.starts[0].duration
     assert first["relative_duration"] == pytest.approx(

@@ -81,6 +81,8 @@ class BatchedStep:
       metrics: The ended episodes' ``episode_metrics``, each with its ``world``
         (none when the environment was made with ``record_metrics=False``).
       diverged: (B,) the episode ended on a physics divergence (``terminated`` too).
+      final_metrics: ``BatchedGraspEnv.episode_metrics`` before the resets: the
+        ended episodes' metrics as (B,) tensors (read them where ``ended``).
     """
 
     observation: torch.Tensor
@@ -91,6 +93,7 @@ class BatchedStep:
     final_observation: torch.Tensor
     metrics: tuple[dict[str, Any], ...]
     diverged: torch.Tensor
+    final_metrics: dict[str, torch.Tensor]
 
     @property
     def ended(self) -> torch.Tensor:
@@ -318,6 +321,7 @@ class BatchedGraspEnv:
         )
         self._done_at_t = to(self._done_at, torch.long)
         self._times = to(times, torch.float64)
+        self._durations = to(arrays["duration"], torch.float64)
         self._max_rotation = math.radians(group.grasp_loss.max_rotation_deg)
         self._max_displacement = group.grasp_loss.max_displacement
         b = num_worlds
@@ -462,9 +466,10 @@ class BatchedGraspEnv:
         ended = terminated | truncated
         final = observation
         metrics: tuple[dict[str, Any], ...] = ()
+        final_metrics = self.episode_metrics()
         if bool(ended.any()):
             if self._record_metrics:
-                metrics = self._metrics(ended, time)
+                metrics = self._metrics(ended)
             final = observation.clone()
             self._start(ended, self._to_device(self._draw(int(ended.sum())), torch.long))
             observation = torch.where(ended[:, None], self._observe(ended), observation)
@@ -477,6 +482,7 @@ class BatchedGraspEnv:
             final_observation=final,
             metrics=metrics,
             diverged=diverged,
+            final_metrics=final_metrics,
         )
 
     # -- internals ------------------------------------------------------------
@@ -681,31 +687,47 @@ class BatchedGraspEnv:
         parts = [groups[g] for g, spec in self._settings._asdict().items() if spec.enabled]
         return torch.cat(parts, dim=1)
 
-    def _metrics(self, ended: torch.Tensor, time: torch.Tensor) -> tuple[dict[str, Any], ...]:
+    def episode_metrics(self) -> dict[str, torch.Tensor]:
+        """Every world's ``episode_metrics`` so far, as (B,) tensors on the device.
+
+        The CPU task's quantities (``GraspStability.episode_metrics``):
+        ``stable_duration_s``, ``relative_duration``, ``held_to_end``,
+        ``mean_grip_force_N``, ``physics_diverged``; and ``overflow`` (the
+        world ran out of contact or constraint capacity) and ``episode`` (an
+        index into ``group.episode_ids``).
+        """
+        now = self._times[self._steps]
+        duration = self._durations[self._episode]
+        lost = ~torch.isnan(self._lost_at)
+        held = torch.where(lost, self._lost_at, now)
+        steps = self._steps.to(torch.float64)
+        return {
+            "episode": self._episode.to(torch.long),
+            "stable_duration_s": held,
+            "relative_duration": torch.clamp(held / duration, max=1.0),
+            "held_to_end": ~lost & (now >= duration - 1e-9),
+            "mean_grip_force_N": torch.where(steps > 0, self._force_sum / steps.clamp(min=1), 0.0),
+            "physics_diverged": self._diverged.clone(),
+            "overflow": self._overflowed.clone(),
+        }
+
+    def _metrics(self, ended: torch.Tensor) -> tuple[dict[str, Any], ...]:
+        """The ended worlds' metrics as the CPU task's dicts (made on the host)."""
         ids = self._group.episode_ids
         worlds = torch.nonzero(ended).flatten().tolist()
-        episode = self._episode.cpu().numpy()
-        lost_at = self._lost_at.cpu().numpy()
-        now = time.cpu().numpy()
-        steps = self._steps.cpu().numpy()
-        force_sum = self._force_sum.cpu().numpy()
-        diverged = self._diverged.cpu().numpy()
-        overflowed = self._overflowed.cpu().numpy()
-        duration = self._host["duration"]
+        values = {k: v.cpu().numpy() for k, v in self.episode_metrics().items()}
         out = []
         for w in worlds:
-            e = int(episode[w])
-            held = float(lost_at[w]) if not math.isnan(lost_at[w]) else float(now[w])
             out.append(
                 {
                     "world": w,
-                    "episode_id": ids[e],
-                    "stable_duration_s": held,
-                    "relative_duration": float(min(1.0, held / duration[e])),
-                    "held_to_end": bool(math.isnan(lost_at[w]) and now[w] >= duration[e] - 1e-9),
-                    "mean_grip_force_N": float(force_sum[w] / steps[w]) if steps[w] else 0.0,
-                    "physics_diverged": bool(diverged[w]),
-                    "overflow": bool(overflowed[w]),
+                    "episode_id": ids[int(values["episode"][w])],
+                    "stable_duration_s": float(values["stable_duration_s"][w]),
+                    "relative_duration": float(values["relative_duration"][w]),
+                    "held_to_end": bool(values["held_to_end"][w]),
+                    "mean_grip_force_N": float(values["mean_grip_force_N"][w]),
+                    "physics_diverged": bool(values["physics_diverged"][w]),
+                    "overflow": bool(values["overflow"][w]),
                 }
             )
         return tuple(out)
