@@ -559,6 +559,13 @@ def train_run(
     elif validation is None:  # a run from before validation.json is resumed as it was
         existing = resume and (out / "config.json").exists()
         validation = ValidationSettings(every=0) if existing else ValidationSettings()
+    batched = None
+    if spec.backend == "warp":  # its checks, before anything is written
+        batched = _batched_collector(
+            spec, config, device, progress, workers, ray_address, branch_threads
+        )
+    elif device != "cpu":
+        raise ValueError(f"device {device!r} is the warp backend's; this run's backend is cpu")
     evaluator = None
     if validation.every > 0:
         reference = None if previous is None else previous["reference"]
@@ -582,8 +589,8 @@ def train_run(
         )
     fileio.write_json(out / _VALIDATION_FILE, description)
     factory = functools.partial(make_env, spec)
-    if spec.backend == "warp":
-        collector = _batched_collector(spec, config, device, progress)
+    if batched is not None:
+        collector = batched
     else:
         collector = make_collector(
             factory, config, workers, ray_address, branch_threads=branch_threads
@@ -604,7 +611,15 @@ def train_run(
         collector.close()
 
 
-def _batched_collector(spec: RunSpec, config: Any, device: str, progress: bool) -> Any:
+def _batched_collector(
+    spec: RunSpec,
+    config: Any,
+    device: str,
+    progress: bool,
+    workers: int = 1,
+    ray_address: str | None = None,
+    branch_threads: int | None = None,
+) -> Any:
     """The ``warp`` backend's collector of a run (``grab_suite.batched``)."""
     from grab_suite.batched import grasp_groups
     from grab_suite.batched.collector import BatchedCollector
@@ -612,6 +627,11 @@ def _batched_collector(spec: RunSpec, config: Any, device: str, progress: bool) 
     if spec.action_space not in ("grip", "joint"):
         raise ValueError(
             f"the warp backend trains grip or joint actions, not {spec.action_space!r}"
+        )
+    if workers > 1 or ray_address is not None or branch_threads is not None:
+        raise ValueError(
+            "the warp backend steps its worlds on one device: workers, ray_address and "
+            "branch_threads are the cpu backend's"
         )
     if spec.slip_branch != "exact":
         raise ValueError(f"the warp backend makes the exact slip branch, not {spec.slip_branch!r}")

@@ -175,17 +175,32 @@ def test_bad_input_is_refused_with_its_name(groups):
         env.step(bad)
     with pytest.raises(ValueError, match="episode indices"):
         env.reset(np.array([0, len(group)]))
+    with pytest.raises(RuntimeError, match="reset"):
+        BatchedGraspEnv(group, 1).step(np.zeros((1, 20)))
+    with pytest.raises(ValueError, match="nconmax"):
+        BatchedGraspEnv(group, 1, nconmax=0)
+    # What only the CPU suite runs is refused before any episode is reset.
     episodes = list(group.episodes)
-    tactile = grasp_groups(
-        group.key[1], "stabilize_constant", episodes=episodes, slip_detector="tactile"
-    )[0]
-    with pytest.raises(ValueError, match="thesis detector"):
-        BatchedGraspEnv(tactile, 1)
-    plus = grasp_groups(
-        group.key[1], "stabilize_constant", episodes=episodes, observation_settings="full_plus"
-    )[0]
-    with pytest.raises(ValueError, match="full, no_slip, proprio_only"):
-        BatchedGraspEnv(plus, 1)
+    for option, match in (
+        ({"slip_detector": "tactile"}, "thesis detector"),
+        ({"observation_settings": "full_plus"}, "full, no_slip, proprio_only"),
+        ({"slip_prediction": "early_stop"}, "early_stop"),
+        ({"slip_branch": "legacy"}, "slip_branch='legacy'"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            grasp_groups(group.key[1], "stabilize_constant", episodes=episodes, **option)
+
+
+def test_a_warp_run_the_backend_cannot_train_is_refused_before_writing(tmp_path):
+    from grab_suite.runs import RunSpec, train_run
+
+    reflex = RunSpec(domain="sphere_large", action_space="reflex_grip", backend="warp")
+    with pytest.raises(ValueError, match="grip or joint"):
+        train_run(tmp_path / "run", reflex, num_batches=1, progress=False)
+    cpu = RunSpec(domain="sphere_large")
+    with pytest.raises(ValueError, match="backend is cpu"):
+        train_run(tmp_path / "run", cpu, num_batches=1, progress=False, device="cuda")
+    assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())
 
 
 def test_observation_layout_is_the_presets(groups):

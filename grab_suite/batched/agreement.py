@@ -79,6 +79,9 @@ class Agreement:
             out[f"{name}_p99"] = float(np.percentile(values, 99)) if len(values) else 0.0
             out[f"{name}_max"] = float(values.max()) if len(values) else 0.0
         same = self.cpu_steps == self.batched_steps
+        never = [not b for b in self.batched_metrics]
+        if any(never):
+            out["episodes_never_ended"] = float(sum(never))
         durations = [
             abs(a["stable_duration_s"] - b["stable_duration_s"])
             for a, b, s in zip(self.cpu_metrics, self.batched_metrics, same)
@@ -88,7 +91,7 @@ class Agreement:
         relative = [
             abs(a["mean_grip_force_N"] - b["mean_grip_force_N"]) / a["mean_grip_force_N"]
             for a, b in zip(self.cpu_metrics, self.batched_metrics)
-            if a["mean_grip_force_N"] > 1.0
+            if b and a["mean_grip_force_N"] > 1.0
         ]
         out["grip_force_relative_error_median"] = float(np.median(relative)) if relative else 0.0
         out["grip_force_relative_error_max"] = float(max(relative, default=0.0))
@@ -164,7 +167,7 @@ def cpu_agreement(
         ended_at: list[int | None] = [None] * worlds
         metrics: list[dict | None] = [None] * worlds
         longest = max(len(actions) for _, actions in references)
-        for k in range(longest):
+        for k in range(2 * longest + 10):  # a world that outlasts its CPU episode, then ends
             action = np.zeros((worlds, env.action_size), dtype=np.float32)
             for w, (_, actions) in enumerate(references):
                 if ended_at[w] is None and k < len(actions):
@@ -195,7 +198,7 @@ def cpu_agreement(
             ids.append(group.episode_ids[w])
             cpu_steps.append(len(actions))
             batched_steps.append(ended_at[w] if ended_at[w] is not None else -1)
-            batched_metrics.append(metrics[w] or {})
+            batched_metrics.append(metrics[w] or {})  # {}: did not end (never seen so far)
     return Agreement(
         episode_ids=tuple(ids),
         cpu_steps=np.array(cpu_steps),

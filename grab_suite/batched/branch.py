@@ -31,7 +31,6 @@ import numpy as np
 import torch
 
 from grab_suite.batched.groups import GraspGroup
-from grab_suite.observables.slip import SlipDetectorConfig
 
 try:
     import mujoco_warp as mjw
@@ -41,34 +40,10 @@ except ImportError as error:  # the optional extra
         f"the batched backend needs MuJoCo Warp: pip install -e '.[warp]' ({error})"
     ) from None
 
-__all__ = ["SlipBranch", "check_prediction"]
+__all__ = ["SlipBranch"]
 
-# Live rows kept per world: a power of two above any coarse history a
-# supported preset reads (timestep_factor x history_samples + the present).
-_RING = 128
-
-
-def check_prediction(group: GraspGroup) -> None:
-    """ValueError unless the group's slip prediction is one the batched backend makes."""
-    config = group.config
-    detector, prediction = config.slip_detector, config.slip_prediction
-    if not isinstance(detector, SlipDetectorConfig):
-        raise ValueError(
-            f"the batched slip branch applies the thesis detector (SlipDetectorConfig), not "
-            f"{getattr(detector, 'name', detector)!r}"
-        )
-    if prediction.learned is not None or prediction.early_stop:
-        raise ValueError(
-            f"the batched slip branch makes whole branches: slip_prediction "
-            f"{prediction.name!r} (learned or early_stop) runs on the CPU suite only"
-        )
-    factor = prediction.timestep_factor
-    history = dataclasses.replace(detector, timestep=detector.timestep * factor).history_samples
-    if factor * history + 1 > _RING:
-        raise ValueError(
-            f"slip_prediction {prediction.name!r}: its detector reads {factor * history} live "
-            f"physics steps back, more than the {_RING - 1} the batched backend keeps"
-        )
+from grab_suite.batched.groups import RING as _RING
+from grab_suite.batched.groups import check_supported
 
 
 @wp.kernel
@@ -132,6 +107,10 @@ class SlipBranch:
         trajectory lengths, each world's episode and wrist index.
       torch_device: Where the times are computed.
       graphs: Runs the rollout as a captured graph (``env.Graphs``; None: plainly).
+      velocities: ``cvel`` and ``cdof_dot`` as the live worlds' last position
+        stage read them (Warp's constraints read the previous velocity
+        stage's): the branch starts from these, so that its first step is the
+        live simulation's next one. None: the live ``Data``'s own.
     """
 
     def __init__(
@@ -141,8 +120,9 @@ class SlipBranch:
         trajectories: tuple[wp.array, wp.array, wp.array, wp.array, wp.array],
         torch_device: torch.device,
         graphs: Any = None,
+        velocities: tuple[wp.array, wp.array] | None = None,
     ) -> None:
-        check_prediction(group)
+        check_supported(group.config)
         config = group.config
         prediction = config.slip_prediction
         self._factor = prediction.timestep_factor
@@ -188,6 +168,7 @@ class SlipBranch:
         )
         self.rollouts = 0  # branch rollouts made (every world's at once)
         self._graphs = graphs
+        self._velocities = velocities or (live.cvel, live.cdof_dot)
 
     @property
     def segments(self) -> int:
@@ -262,8 +243,10 @@ class SlipBranch:
     def _rollout(self) -> None:
         """Copies every world's present state into the branch and rolls it out."""
         live, branch = self._live, self._d
-        for name in ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "time", "cvel", "cdof_dot"):
+        for name in ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "time"):
             wp.copy(getattr(branch, name), getattr(live, name))
+        wp.copy(branch.cvel, self._velocities[0])
+        wp.copy(branch.cdof_dot, self._velocities[1])
         wp.copy(branch.mocap_pos, live.mocap_pos)
         wp.copy(branch.mocap_quat, live.mocap_quat)
         wrist_pos, wrist_quat, length, episode, index = self._trajectories

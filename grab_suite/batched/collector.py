@@ -17,6 +17,7 @@ on the run's seed, the batch index and the policy variables.
 
 from __future__ import annotations
 
+import collections
 import time
 from collections.abc import Mapping, Sequence
 
@@ -67,6 +68,8 @@ class BatchedCollector:
         per 256 worlds on a GPU, one per world on the CPU device; at most the
         number of groups).
       grip_scale: ``FingerGripAction``'s scale.
+      cache_size: Environments kept between batches (each holds its worlds'
+        two Warp ``Data`` and captured graphs); the least recently used go first.
     """
 
     def __init__(
@@ -79,6 +82,7 @@ class BatchedCollector:
         device: str = "cpu",
         groups_per_batch: int | None = None,
         grip_scale: float = DEFAULT_GRIP_SCALE,
+        cache_size: int = 64,
     ) -> None:
         if action_space not in ACTION_SPACES:
             raise ValueError(
@@ -97,8 +101,8 @@ class BatchedCollector:
         # costs alike, and each may have a group of its own.
         on_gpu = str(device).startswith("cuda")
         default = max(1, config.num_envs // 256) if on_gpu else config.num_envs
-        per_batch = groups_per_batch or min(len(groups), default)
-        if not 1 <= per_batch <= min(len(groups), config.num_envs):
+        per_batch = min(len(groups), default) if groups_per_batch is None else groups_per_batch
+        if type(per_batch) is not int or not 1 <= per_batch <= min(len(groups), config.num_envs):
             raise ValueError(
                 f"groups_per_batch must be from 1 to {min(len(groups), config.num_envs)} "
                 f"(groups and worlds), got {per_batch}"
@@ -110,7 +114,23 @@ class BatchedCollector:
         self._device = device
         self._per_batch = per_batch
         self._grip_scale = float(grip_scale)
-        self._envs: dict[tuple[int, int], BatchedGraspEnv] = {}
+        sizes = np.array([len(g) for g in self._groups], dtype=float)
+        self._weights = sizes / sizes.sum()
+        self._envs: collections.OrderedDict[tuple[int, int], BatchedGraspEnv] = (
+            collections.OrderedDict()
+        )
+        self._cache_size = max(self._per_batch, cache_size)
+        keys = sorted(environment_spec.observations)
+        wanted = sorted(
+            obs_presets.KEYS[g]
+            for g, spec in groups[0].observation_settings._asdict().items()
+            if spec.enabled
+        )
+        if keys != wanted:
+            raise ValueError(
+                f"the spec observes {keys}, the groups' preset {wanted}: make the spec from "
+                "the groups' task"
+            )
         first = self._env(0, 1)
         self._torch_device = first.torch_device
         self._order = torch.as_tensor(
@@ -145,6 +165,7 @@ class BatchedCollector:
         return self._per_batch
 
     def _env(self, group: int, worlds: int) -> BatchedGraspEnv:
+        """The environment of ``worlds`` worlds of a group, kept in a cache of ``cache_size``."""
         key = (group, worlds)
         env = self._envs.get(key)
         if env is None:
@@ -152,13 +173,18 @@ class BatchedCollector:
                 self._groups[group], worlds, device=self._device, record_metrics=False
             )
             self._envs[key] = env
+            while len(self._envs) > self._cache_size:
+                self._envs.popitem(last=False)  # the least recently used
+        self._envs.move_to_end(key)
         return env
 
     def _plan(self, batch_index: int) -> list[tuple[int, int]]:
         """(group, worlds) of the batch's environments."""
         seed = self._config.seed
         rng = np.random.default_rng(derive_seed(seed, batch_index, _GROUP_STREAM))
-        chosen = rng.choice(len(self._groups), size=self._per_batch, replace=False)
+        # Groups weighted by their episodes, so that each episode is about as likely
+        # as in the CPU suite's uniform draw over episodes.
+        chosen = rng.choice(len(self._groups), size=self._per_batch, replace=False, p=self._weights)
         counts = np.full(self._per_batch, self._config.num_envs // self._per_batch)
         counts[: self._config.num_envs % self._per_batch] += 1
         return [(int(g), int(n)) for g, n in zip(chosen, counts)]

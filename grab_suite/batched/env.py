@@ -39,7 +39,7 @@ import mujoco
 import numpy as np
 import torch
 
-from grab_suite.batched.groups import GraspGroup, group_arrays
+from grab_suite.batched.groups import SUPPORTED_PRESETS, GraspGroup, check_supported, group_arrays
 from grab_suite.observables import presets as obs_presets
 
 try:
@@ -53,16 +53,18 @@ except ImportError as error:  # the optional extra
 
 __all__ = ["SUPPORTED_PRESETS", "BatchedGraspEnv", "BatchedStep"]
 
-# The observation presets the batched backend makes (``full``'s slip prediction
-# by ``grab_suite.batched.branch``); ``full_plus`` needs the branch's grasp-loss test.
-SUPPORTED_PRESETS = ("full", "no_slip", "proprio_only")
 # MuJoCo's bound on a sound state (mjMAXVAL in engine_forward.c's mj_checkPos,
 # mj_checkVel, mj_checkAcc): beyond it, or non-finite, C MuJoCo warns
 # (mjWARN_BADQPOS/QVEL/QACC) and the CPU task ends the episode as diverged.
 MAX_STATE_VALUE = 1e10
-# Overflows that mean a world's physics dropped contacts or constraints; the
-# solver's iteration limit (OverflowType.ITERATIONS) is not one.
-_CAPACITY_OVERFLOWS = ~int(mjw.OverflowType.ITERATIONS) if hasattr(mjw, "OverflowType") else ~0
+# Overflows that mean a world's physics dropped contacts, constraints or
+# sensor matches (its capacity, nconmax/njmax, was too small). The solver's
+# and line search's iteration limits and the EPA horizon are not among them:
+# C MuJoCo reaches those too, and carries on.
+_CAPACITY_OVERFLOWS = 0
+for _name in ("NEFC", "NJMAX_NNZ", "BROADPHASE", "NARROWPHASE", "CCD", "HFIELD", "CONTACT_MATCH",
+              "NVMAX"):  # fmt: skip
+    _CAPACITY_OVERFLOWS |= int(getattr(mjw.OverflowType, _name, 0))
 _CONTACT_VALUES = 10  # found, force (3), position (3), normal (3): contacts.py
 
 
@@ -223,18 +225,7 @@ class BatchedGraspEnv:
         if type(num_worlds) is not int or num_worlds < 1:
             raise ValueError(f"num_worlds must be an integer >= 1, got {num_worlds!r}")
         settings = group.observation_settings
-        preset = next(
-            (name for name, value in obs_presets.PRESETS.items() if value == settings), None
-        )
-        if preset not in SUPPORTED_PRESETS:
-            raise ValueError(
-                f"the batched backend observes the {', '.join(SUPPORTED_PRESETS)} presets, not "
-                f"{preset or settings!r}"
-            )
-        if settings.slip_prediction.enabled:
-            from grab_suite.batched.branch import check_prediction
-
-            check_prediction(group)  # before any device work
+        check_supported(group.config)  # before any device work
         self._group = group
         self._record_metrics = record_metrics
         self._settings = settings
@@ -244,6 +235,8 @@ class BatchedGraspEnv:
         self._device = wp.get_device(device)
         self._torch_device = torch.device(wp.device_to_torch(self._device))
         self._graphs = Graphs(self._device.is_cuda if capture is None else bool(capture))
+        self._torch_stream = torch.cuda.Stream(self._torch_device) if self._device.is_cuda else None
+        self._started = False
         model = group.model
         arrays = group_arrays(group)
         self._host = arrays
@@ -253,6 +246,9 @@ class BatchedGraspEnv:
             self._set_host_state(model, data, e)
             mujoco.mj_forward(model, data)
             most_contacts, most_rows = max(most_contacts, data.ncon), max(most_rows, data.nefc)
+        for name, value in (("nconmax", nconmax), ("njmax", njmax)):
+            if value is not None and (type(value) is not int or value < 1):
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         self._nconmax = nconmax or max(64, 4 * most_contacts)
         self._njmax = njmax or max(256, 4 * most_rows)
         with self._scope():
@@ -303,7 +299,11 @@ class BatchedGraspEnv:
             name: to(arrays[name])
             for name in ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat")
         }
-        self._moving_starts = bool(np.any(arrays["qvel"] != 0))
+        if np.any(arrays["qvel"] != 0):
+            raise ValueError(
+                f"group {group.key}: the batched backend starts episodes at rest (qvel 0); "
+                "an episode starts moving"
+            )
         self._joint_forces = to(arrays["joint_forces"])
         self._rel_pos, self._rel_mat = to(arrays["rel_pos"]), to(arrays["rel_mat"])
         self._layout = {
@@ -326,6 +326,7 @@ class BatchedGraspEnv:
         self._max_displacement = group.grasp_loss.max_displacement
         b = num_worlds
         self._steps = torch.zeros(b, dtype=torch.long, device=self._torch_device)
+        self._sound_steps = torch.zeros(b, dtype=torch.long, device=self._torch_device)
         self._force_sum = torch.zeros(b, dtype=torch.float64, device=self._torch_device)
         self._lost_at = torch.full((b,), math.nan, dtype=torch.float64, device=self._torch_device)
         self._diverged = torch.zeros(b, dtype=torch.bool, device=self._torch_device)
@@ -347,6 +348,7 @@ class BatchedGraspEnv:
                     ),
                     self._torch_device,
                     self._graphs,
+                    (self._cvel_before, self._cdof_dot_before),
                 )
         self._observation_size = sum(
             obs_presets.SIZES[g] for g, spec in settings._asdict().items() if spec.enabled
@@ -408,6 +410,24 @@ class BatchedGraspEnv:
           episodes: (B,) each world's episode (indices into ``group.episode_ids``);
             None: drawn with the environment's seed.
         """
+        with self._scope():
+            observation = self._reset(episodes)
+        self._started = True
+        return observation
+
+    def step(self, action: torch.Tensor | np.ndarray) -> BatchedStep:
+        """Applies (B, 20) actions for one control step (see the module docstring).
+
+        Raises:
+          RuntimeError: before the first ``reset``.
+          ValueError: a wrong shape or a non-finite action (naming the worlds).
+        """
+        if not self._started:
+            raise RuntimeError("call reset() before the first step()")
+        with self._scope():
+            return self._step(action)
+
+    def _reset(self, episodes: Sequence[int] | np.ndarray | None) -> torch.Tensor:
         chosen = self._draw(self._num_worlds) if episodes is None else np.asarray(episodes)
         if chosen.shape != (self._num_worlds,) or not np.issubdtype(chosen.dtype, np.integer):
             raise ValueError(
@@ -422,12 +442,7 @@ class BatchedGraspEnv:
         self._start(everything, self._to_device(chosen, torch.long))
         return self._observe()
 
-    def step(self, action: torch.Tensor | np.ndarray) -> BatchedStep:
-        """Applies (B, 20) actions for one control step (see the module docstring).
-
-        Raises:
-          ValueError: a wrong shape or a non-finite action (naming the worlds).
-        """
+    def _step(self, action: torch.Tensor | np.ndarray) -> BatchedStep:
         action = torch.as_tensor(action, dtype=torch.float32, device=self._torch_device)
         b, n = self._num_worlds, self.action_size
         if action.shape != (b, n):
@@ -445,6 +460,7 @@ class BatchedGraspEnv:
         self._physics_step()
         self._steps += 1
         diverged = self._check_divergence()
+        self._sound_steps += ~diverged  # a diverged step adds no grip force (after_step)
         lost = self._grasp_lost() & ~diverged
         time = self._times[self._steps]
         force = self._grip_force().to(torch.float64)
@@ -489,13 +505,22 @@ class BatchedGraspEnv:
 
     @contextlib.contextmanager
     def _scope(self) -> Iterator[None]:
-        """Warp's device, and on a GPU torch's stream, so that both work in one order."""
+        """Warp's device, and on a GPU the environment's own stream for Warp and torch alike.
+
+        The stream is not the legacy default stream, on which CUDA refuses a
+        graph capture; it waits for the caller's stream on entry (the actions
+        it was given) and the caller's waits for it on exit (the tensors returned).
+        """
         with wp.ScopedDevice(self._device):
-            if self._device.is_cuda:
-                with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream())):
-                    yield
-            else:
+            stream = self._torch_stream
+            if stream is None:
                 yield
+                return
+            caller = torch.cuda.current_stream(self._torch_device)
+            stream.wait_stream(caller)
+            with torch.cuda.stream(stream), wp.ScopedStream(wp.stream_from_torch(stream)):
+                yield
+            caller.wait_stream(stream)
 
     def _to_device(self, values: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         return torch.as_tensor(np.asarray(values), dtype=dtype, device=self._torch_device)
@@ -526,10 +551,13 @@ class BatchedGraspEnv:
         # forward pass below rebuilds the constraint rows that step1 built and
         # their next step is the one they would have taken without this reset.
         for name, before in (("cvel", self._cvel_before), ("cdof_dot", self._cdof_dot_before)):
-            v[name][~worlds] = wp.to_torch(before)[~worlds]
+            kept = wp.to_torch(before)
+            v[name][~worlds] = kept[~worlds]
             v[name][worlds] = 0.0
+            kept[worlds] = 0.0  # what the coming forward pass reads, as a step1 would
         self._index[worlds] = 0
         self._steps[worlds] = 0
+        self._sound_steps[worlds] = 0
         self._force_sum[worlds] = 0.0
         self._lost_at[worlds] = math.nan
         self._diverged[worlds] = False
@@ -540,9 +568,6 @@ class BatchedGraspEnv:
         # state, which the others' next step2 recomputes anyway; only the reset
         # worlds' contact readings are kept.
         with self._scope():
-            if self._moving_starts:  # velocities first, so that the constraints see them
-                mjw.fwd_position(self._m, self._d)
-                mjw.fwd_velocity(self._m, self._d)
             # dm_control's Physics.after_reset: the reset's forward pass runs
             # with actuation disabled, so the first observation reads no motor force.
             flags = self._m.opt.disableflags
@@ -700,7 +725,7 @@ class BatchedGraspEnv:
         duration = self._durations[self._episode]
         lost = ~torch.isnan(self._lost_at)
         held = torch.where(lost, self._lost_at, now)
-        steps = self._steps.to(torch.float64)
+        steps = self._sound_steps.to(torch.float64)
         return {
             "episode": self._episode.to(torch.long),
             "stable_duration_s": held,

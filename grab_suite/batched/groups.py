@@ -20,10 +20,67 @@ import numpy as np
 from tqdm import tqdm
 
 from grab_suite.data import Episode
+from grab_suite.observables import presets as obs_presets
+from grab_suite.observables.slip import SlipDetectorConfig
 from grab_suite.tasks.config import GraspLoss, TaskConfig
 from grab_suite.tasks.grasp_stability import ReplayLayout, ReplayStart
 
-__all__ = ["GraspGroup", "grasp_groups", "group_arrays"]
+__all__ = [
+    "RING",
+    "SUPPORTED_PRESETS",
+    "GraspGroup",
+    "check_supported",
+    "grasp_groups",
+    "group_arrays",
+]
+
+
+# The observation presets the batched backend makes (``full``'s slip prediction
+# by ``grab_suite.batched.branch``); ``full_plus`` needs the branch's grasp-loss test.
+SUPPORTED_PRESETS = ("full", "no_slip", "proprio_only")
+# Live rows of contact distances kept per world: a power of two above any
+# coarse past a supported preset reads (timestep_factor x history_samples + 1).
+RING = 128
+
+
+def check_supported(config: TaskConfig) -> None:
+    """ValueError naming the option unless the batched backend runs a task of ``config``."""
+    settings = config.observations
+    preset = next((n for n, v in obs_presets.PRESETS.items() if v == settings), None)
+    if preset not in SUPPORTED_PRESETS:
+        raise ValueError(
+            f"the batched backend observes the {', '.join(SUPPORTED_PRESETS)} presets, not "
+            f"{preset or settings!r}"
+        )
+    if config.physics_params.cone != "elliptic":
+        raise ValueError(
+            f"the batched backend sums the grip force from elliptic cones' normal rows, not "
+            f"cone={config.physics_params.cone!r}"
+        )
+    if not settings.slip_prediction.enabled:
+        return
+    detector, prediction = config.slip_detector, config.slip_prediction
+    if config.slip_branch != "exact":
+        raise ValueError(
+            f"the batched slip branch is exact, not slip_branch={config.slip_branch!r}"
+        )
+    if not isinstance(detector, SlipDetectorConfig):
+        raise ValueError(
+            f"the batched slip branch applies the thesis detector (SlipDetectorConfig), not "
+            f"{getattr(detector, 'name', detector)!r}"
+        )
+    if prediction.learned is not None or prediction.early_stop:
+        raise ValueError(
+            f"the batched slip branch makes whole branches: slip_prediction "
+            f"{prediction.name!r} (learned or early_stop) runs on the CPU suite only"
+        )
+    factor = prediction.timestep_factor
+    history = dataclasses.replace(detector, timestep=detector.timestep * factor).history_samples
+    if factor * history + 1 > RING:
+        raise ValueError(
+            f"slip_prediction {prediction.name!r}: its detector reads {factor * history} live "
+            f"physics steps back, more than the {RING - 1} the batched backend keeps"
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +146,7 @@ def grasp_groups(
 
     Raises:
       ValueError: an unknown domain, task or option (as ``suite.load`` says),
-        or a slip-prediction preset other than ``fast`` or ``exact``.
+        or one the batched backend does not run (``check_supported``).
     """
     from grab_suite import suite
 
@@ -101,6 +158,7 @@ def grasp_groups(
     env = suite.load(domain, task, task_kwargs=kwargs)
     cpu_task = env.task
     config = cpu_task.config
+    check_supported(config)  # before the resets
     by_key: dict[tuple[str, str], list[Episode]] = {}
     for episode in cpu_task.episodes:
         by_key.setdefault((episode.subject, episode.object_name), []).append(episode)
