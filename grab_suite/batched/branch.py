@@ -30,7 +30,9 @@ import mujoco
 import numpy as np
 import torch
 
-from grab_suite.batched.groups import GraspGroup
+from grab_suite.batched.env import place_wrist
+from grab_suite.batched.groups import RING as _RING
+from grab_suite.batched.groups import GraspGroup, check_supported
 
 try:
     import mujoco_warp as mjw
@@ -41,9 +43,6 @@ except ImportError as error:  # the optional extra
     ) from None
 
 __all__ = ["SlipBranch"]
-
-from grab_suite.batched.groups import RING as _RING
-from grab_suite.batched.groups import check_supported
 
 
 @wp.kernel
@@ -62,28 +61,6 @@ def _record_distances(
 def _advance(count: wp.array(dtype=int)):
     world = wp.tid()
     count[world] = count[world] + 1
-
-
-@wp.kernel
-def _branch_wrist(
-    wrist_pos: wp.array3d(dtype=float),
-    wrist_quat: wp.array3d(dtype=float),
-    length: wp.array(dtype=int),
-    episode: wp.array(dtype=int),
-    index: wp.array(dtype=int),
-    offset: int,
-    mocap_id: int,
-    mocap_pos: wp.array2d(dtype=wp.vec3),
-    mocap_quat: wp.array2d(dtype=wp.quat),
-):
-    """The wrist pose ``offset`` physics steps ahead (held at the trajectory's end)."""
-    world = wp.tid()
-    e = episode[world]
-    k = wp.min(index[world] + offset, length[e] - 1)
-    mocap_pos[world, mocap_id] = wp.vec3(wrist_pos[e, k, 0], wrist_pos[e, k, 1], wrist_pos[e, k, 2])
-    mocap_quat[world, mocap_id] = wp.quat(
-        wrist_quat[e, k, 0], wrist_quat[e, k, 1], wrist_quat[e, k, 2], wrist_quat[e, k, 3]
-    )
 
 
 @wp.kernel
@@ -252,10 +229,11 @@ class SlipBranch:
         wrist_pos, wrist_quat, length, episode, index = self._trajectories
         for k in range(self._steps):
             wp.launch(
-                _branch_wrist,
+                place_wrist,
                 dim=live.nworld,
                 inputs=[
-                    wrist_pos, wrist_quat, length, episode, index, k * self._factor, self._mocap_id,
+                    wrist_pos, wrist_quat, length, episode, index, k * self._factor, 0,
+                    self._mocap_id,
                 ],
                 outputs=[branch.mocap_pos, branch.mocap_quat],
             )  # fmt: skip

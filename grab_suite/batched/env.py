@@ -51,7 +51,7 @@ except ImportError as error:  # the optional extra
         f"(mujoco-warp and warp-lang; {error})"
     ) from None
 
-__all__ = ["SUPPORTED_PRESETS", "BatchedGraspEnv", "BatchedStep"]
+__all__ = ["SUPPORTED_PRESETS", "BatchedGraspEnv", "BatchedStep", "Graphs", "place_wrist"]
 
 # MuJoCo's bound on a sound state (mjMAXVAL in engine_forward.c's mj_checkPos,
 # mj_checkVel, mj_checkAcc): beyond it, or non-finite, C MuJoCo warns
@@ -103,21 +103,28 @@ class BatchedStep:
 
 
 @wp.kernel
-def _move_wrist(
+def place_wrist(
     wrist_pos: wp.array3d(dtype=float),
     wrist_quat: wp.array3d(dtype=float),
     length: wp.array(dtype=int),
     episode: wp.array(dtype=int),
     index: wp.array(dtype=int),
+    offset: int,
+    advance: int,
     mocap_id: int,
     mocap_pos: wp.array2d(dtype=wp.vec3),
     mocap_quat: wp.array2d(dtype=wp.quat),
 ):
-    """``MocapWrist.before_substep``: the target moves to the trajectory's next sample."""
+    """The wrist target at its trajectory sample ``index + offset`` (held at the end).
+
+    With ``advance`` the index moves there (``MocapWrist.before_substep``:
+    offset 1); without, it stays (the slip branch's poses ahead).
+    """
     world = wp.tid()
     e = episode[world]
-    k = wp.min(index[world] + 1, length[e] - 1)
-    index[world] = k
+    k = wp.min(index[world] + offset, length[e] - 1)
+    if advance != 0:
+        index[world] = k
     mocap_pos[world, mocap_id] = wp.vec3(wrist_pos[e, k, 0], wrist_pos[e, k, 1], wrist_pos[e, k, 2])
     # MuJoCo's (w, x, y, z) order, as put_data copies mjData.mocap_quat.
     mocap_quat[world, mocap_id] = wp.quat(
@@ -596,7 +603,7 @@ class BatchedGraspEnv:
         substeps = self._group.control_substeps
         for substep in range(substeps):
             wp.launch(
-                _move_wrist,
+                place_wrist,
                 dim=self._num_worlds,
                 inputs=[
                     self._wrist_pos,
@@ -604,6 +611,8 @@ class BatchedGraspEnv:
                     self._length,
                     self._episode_wp,
                     self._index_wp,
+                    1,
+                    1,
                     self._group.layout.mocap_id,
                 ],
                 outputs=[d.mocap_pos, d.mocap_quat],
