@@ -11,9 +11,10 @@ prediction) and without (``stabilize_constant_noslip``), side by side in
 this one run. Each is timed over ``--steps`` control steps after three
 untimed ones (kernel compilation and graph capture); a world's control step
 is 10 physics steps. Then PPO end to end (``BatchedCollector`` and the PPO
-learner, grip actions, slip on) at the largest B that ran, for
-``--ppo-batches`` batches of 32 steps per world after one untimed batch,
-and the thesis's budget of 500 x 16,384 steps at that rate.
+learner, grip actions, slip on) at the largest B that ran, on one group per
+256 worlds (the same ones every batch: the steady state, after one untimed
+batch), for ``--ppo-batches`` batches of 32 steps per world, and the
+thesis's budget of 500 x 16,384 steps at that rate.
 
 The figures go to stdout as a table and to ``--json``. Sizes whose turn comes
 after ``--budget-s`` seconds are skipped (and listed), so that the script ends
@@ -93,13 +94,17 @@ def _ppo_rate(groups, worlds: int, device: str, batches: int) -> dict[str, float
     )
     spec = RunSpec(task=TASKS["slip"], action_space="grip")
     environment_spec = acme.make_environment_spec(make_env(spec, split="train"))
+    # The steady state of a long run: the same groups every batch, so that the
+    # untimed batch has built their environments and compiled their kernels
+    # (a group's first use costs both once; docs/batched.md).
+    per_batch = min(len(groups), max(1, worlds // 256))
     collector = BatchedCollector(
-        groups,
+        groups[:per_batch],
         config,
         environment_spec,
         action_space="grip",
         device=device,
-        groups_per_batch=min(len(groups), max(1, worlds // 256)),
+        groups_per_batch=per_batch,
     )
     with tempfile.TemporaryDirectory() as folder:
         train(None, config, folder, num_batches=1, collector=collector, progress=False)
