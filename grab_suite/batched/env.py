@@ -207,8 +207,8 @@ class BatchedGraspEnv:
       device: A Warp device (``cpu``, ``cuda``, ``cuda:1``).
       seed: Draws each reset's episode (a world's first episode too).
       nconmax, njmax: Contacts and constraint rows allocated per world
-        (default: four times the largest any episode's reset state has, at
-        least 64 and 256). A world that overflows them ends its episode as
+        (default: 8 and 16 times the largest any episode's reset state has, at
+        least 128 and 1024). A world that overflows them ends its episode as
         diverged, with ``overflow`` in its metrics.
       capture: Replay the physics step, the grip-force solve and the slip
         branch as captured graphs (``Graphs``; the same numbers, bit for bit).
@@ -256,8 +256,11 @@ class BatchedGraspEnv:
         for name, value in (("nconmax", nconmax), ("njmax", njmax)):
             if value is not None and (type(value) is not int or value < 1):
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        self._nconmax = nconmax or max(64, 4 * most_contacts)
-        self._njmax = njmax or max(256, 4 * most_rows)
+        # Warp makes more contacts than C MuJoCo for some geom pairs, and a squeezing
+        # policy makes more than a reset state: 256 rows overflowed in PPO's first
+        # batches on the largest train group (docs/batched.md).
+        self._nconmax = nconmax or max(128, 8 * most_contacts)
+        self._njmax = njmax or max(1024, 16 * most_rows)
         with self._scope():
             self._m = mjw.put_model(model)
             self._d = mjw.put_data(
