@@ -498,7 +498,8 @@ def reflex_validation(plan: Plan, *, workers: int = 1) -> dict[str, Any]:
 def plot_plan_curves(
     plan: Plan, out: str | os.PathLike[str], *, reflex: Mapping[str, Any] | None = None
 ) -> list[str]:
-    """One figure per experiment: the validation score and batch return of every seed.
+    """One figure per experiment with a trained run: the validation score and batch return
+    of every seed (an experiment none of whose runs has begun gets no figure).
 
     ``reflex`` (`reflex_validation`) draws the slip reflex's validation score
     as a line to beat.
@@ -510,9 +511,11 @@ def plot_plan_curves(
 
     paths = []
     for name, entry in plan.experiments.items():
+        runs = {seed: _rows(plan.run_dir(name, seed)) for seed in plan.seeds}
+        if not any(rows for rows in runs.values()):
+            continue
         fig, (score, returns) = plt.subplots(1, 2, figsize=(11, 3.6))
-        for seed in plan.seeds:
-            rows = _rows(plan.run_dir(name, seed))
+        for seed, rows in runs.items():
             scored = [
                 (r["env_steps"], r["val_score"])
                 for r in rows
