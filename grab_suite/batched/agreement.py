@@ -213,3 +213,45 @@ def cpu_agreement(
         ),
         horizon_s=groups[0].config.slip_horizon * groups[0].model.opt.timestep,
     )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m grab_suite.batched.agreement``: the comparison on one group per object."""
+    import argparse
+
+    from grab_suite.batched.groups import grasp_groups
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="stabilize_constant", help="a named task")
+    parser.add_argument("--split", default="validation")
+    parser.add_argument(
+        "--groups", type=int, default=0, help="groups, one per object first (0: all)"
+    )
+    parser.add_argument(
+        "--std", type=float, default=0.0, help="residual action std (N*m; 0: the baseline)"
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args(argv)
+    groups = grasp_groups("all", args.task, split=args.split, action_mode="residual")
+    firsts = {}
+    for group in groups:
+        firsts.setdefault(group.key[1], group)
+    chosen = list(firsts.values()) + [g for g in groups if g not in firsts.values()]
+    chosen = chosen[: args.groups] if args.groups > 0 else chosen
+    result = cpu_agreement(chosen, action_std=args.std, seed=args.seed, device=args.device)
+    steps = np.abs(result.cpu_steps - result.batched_steps)
+    print(f"| figure | {args.task}, {args.split}, {len(chosen)} groups, std {args.std} |")
+    print("|---|---|")
+    print(f"| ends within one step | {np.mean(steps <= 1):.6g} |")
+    for key, value in result.summary().items():
+        print(f"| {key} | {value:.6g} |")
+    for key, values in result.early_errors.items():
+        if len(values):
+            p99 = float(np.percentile(values, 99))
+            print(f"| first {result.early_steps} steps: {key}_p99 | {p99:.3g} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
