@@ -41,6 +41,7 @@ import torch
 
 from grab_suite.batched.groups import SUPPORTED_PRESETS, GraspGroup, check_supported, group_arrays
 from grab_suite.observables import presets as obs_presets
+from grab_suite.observables.contacts import CONTACT_VALUES
 
 try:
     import mujoco_warp as mjw
@@ -65,7 +66,6 @@ _CAPACITY_OVERFLOWS = 0
 for _name in ("NEFC", "NJMAX_NNZ", "BROADPHASE", "NARROWPHASE", "CCD", "HFIELD", "CONTACT_MATCH",
               "NVMAX"):  # fmt: skip
     _CAPACITY_OVERFLOWS |= int(getattr(mjw.OverflowType, _name, 0))
-_CONTACT_VALUES = 10  # found, force (3), position (3), normal (3): contacts.py
 
 
 @dataclasses.dataclass(frozen=True)
@@ -287,7 +287,7 @@ class BatchedGraspEnv:
         # Where each contact sensor's values are among the kept columns.
         position = np.full(model.nsensordata, -1)
         position[acc] = np.arange(len(acc))
-        readings = layout.contact_adr[:, None] + np.arange(_CONTACT_VALUES)
+        readings = layout.contact_adr[:, None] + np.arange(CONTACT_VALUES)
         if np.any(position[readings] < 0):
             raise ValueError(
                 f"group {group.key}: a contact sensor is not an acceleration-stage one"

@@ -11,6 +11,7 @@ comes from the CPU suite itself, so both start from the same numbers.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -199,8 +200,6 @@ def grasp_groups(
 
 def _copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
     """A model of its own (the environment's cache may free the one it holds)."""
-    import copy
-
     return copy.copy(model)
 
 

@@ -37,6 +37,7 @@ import numpy as np
 from dm_control import mjcf
 
 __all__ = [
+    "CONTACT_VALUES",
     "DISTANCE_CUTOFF",
     "SegmentContacts",
     "SensorSignals",
@@ -51,7 +52,7 @@ __all__ = [
 # of contact for the slip detector.
 DISTANCE_CUTOFF = 0.01
 # Values per contact sensor reading: found (1), force (3), position (3), normal (3).
-_CONTACT_VALUES = 10
+CONTACT_VALUES = 10
 # Frame sensors of each segment's body and of the object's body (world frame).
 _SEGMENT_FRAME_SENSORS = ("framepos", "framequat", "framelinvel", "frameangvel")
 _OBJECT_FRAME_SENSORS = ("framepos", "framelinvel", "frameangvel")
@@ -182,7 +183,7 @@ class SegmentContacts:
         Computed by MuJoCo in the step's constraint stage.
         """
         data = physics.bind(self._contact_sensors).sensordata
-        return np.asarray(data).reshape(-1, _CONTACT_VALUES)
+        return np.asarray(data).reshape(-1, CONTACT_VALUES)
 
     def positions(self, physics: mjcf.Physics) -> np.ndarray:
         """``[n_segments, 3]`` contact positions in each segment's body frame (m), 0 if none.
@@ -277,7 +278,7 @@ class SensorSignals:
 
     @functools.cached_property
     def _contact(self) -> np.ndarray:
-        return self._vectors(self._columns.contact, _CONTACT_VALUES)  # (T, N, 10)
+        return self._vectors(self._columns.contact, CONTACT_VALUES)  # (T, N, 10)
 
     @functools.cached_property
     def _from_segment(self) -> np.ndarray:
