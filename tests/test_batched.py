@@ -9,7 +9,7 @@ import torch
 pytest.importorskip("mujoco_warp", reason="the batched backend needs the warp extra")
 
 from grab_suite.batched import BatchedGraspEnv, grasp_groups
-from grab_suite.batched.agreement import cpu_agreement
+from grab_suite.batched.agreement import cpu_agreement, cpu_baseline_ends
 from grab_suite.observables import presets
 
 TASK = "stabilize_constant_noslip"
@@ -88,6 +88,30 @@ def test_batched_follows_the_cpu_suite(agreement):
     assert early["contact_position"] < 1e-4  # m
     assert early["contact_normal_force"] < 0.05  # N
     assert summary["grip_force_relative_error_median"] < 0.02
+
+
+def test_c_mujoco_moves_as_many_ends_under_a_tiny_joint_force_noise(groups, agreement):
+    """How far a grasp's end step can be held: C MuJoCo against itself.
+
+    Replayed directly, C MuJoCo ends every episode where the CPU suite does. A
+    Gaussian generalised force of 1e-5 N*m at every physics step (round-off
+    far below a float32 contact force's; Warp's constraint forces differ from
+    C's by about 1e-3 N) moves 3 to 6 of the 81 ends with seeds 0-2, as many
+    as float32 Warp moves (5): termination steps are that sensitive, whatever
+    the backend (docs/batched.md).
+    """
+    exact = np.concatenate([cpu_baseline_ends(g) for g in groups])
+    assert np.array_equal(exact, agreement.cpu_steps)
+    shares = []
+    for seed in range(3):
+        noisy = [cpu_baseline_ends(g, force_std=1e-5, seed=seed) for g in groups]
+        shares.append(np.mean(np.concatenate(noisy) == agreement.cpu_steps))
+    assert max(shares) < 1.0
+    # Warp is about as close to C MuJoCo as C MuJoCo is to itself under that
+    # noise (two episodes' slack: Warp's float32 results may differ between CPUs).
+    assert agreement.termination_agreement >= min(shares) - 2 / 81
+    with pytest.raises(ValueError, match="force_std"):
+        cpu_baseline_ends(groups[0], force_std=math.nan)
 
 
 def test_slip_predictions_follow_the_cpu_suites_branch(slip_agreement):

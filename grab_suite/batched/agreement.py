@@ -9,6 +9,11 @@ episode metrics. The two are not bit for bit alike: Warp computes in float32
 (the CPU suite in float64), and contact dynamics amplify round-off, so the
 errors are reported as distributions (docs/batched.md states the tolerances
 the tests hold them to).
+
+``cpu_baseline_ends`` measures how sensitive those ends are in C MuJoCo
+itself: it replays the baseline (the initial joint forces held) with and
+without a tiny Gaussian joint force at every physics step, the size of the
+round-off a float32 solver makes, and gives the step each episode ends on.
 """
 
 from __future__ import annotations
@@ -17,12 +22,13 @@ import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 
+import mujoco
 import numpy as np
 
 from grab_suite.batched.groups import GraspGroup
 from grab_suite.observables import presets as obs_presets
 
-__all__ = ["Agreement", "cpu_agreement"]
+__all__ = ["Agreement", "cpu_agreement", "cpu_baseline_ends"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,6 +221,64 @@ def cpu_agreement(
     )
 
 
+def cpu_baseline_ends(group: GraspGroup, *, force_std: float = 0.0, seed: int = 0) -> np.ndarray:
+    """(E,) the control step each of the group's episodes ends on in C MuJoCo, under the baseline.
+
+    The episodes are replayed on the group's compiled model from their reset
+    states, as the CPU suite steps them (the wrist target at its trajectory's
+    next sample before every physics step, ``mj_step2`` then ``mj_step1``),
+    with the initial joint forces held: the baseline, which residual actions
+    of zero give. With ``force_std`` > 0 every physics step adds a Gaussian
+    generalised force of that standard deviation (N*m on the hinges, N
+    and N*m on the free joints) to every degree of freedom
+    (``qfrc_applied``), seeded by ``seed``. Without it the ends are the CPU
+    suite's (tested).
+    """
+    if force_std < 0 or not math.isfinite(force_std):
+        raise ValueError(f"force_std must be finite and >= 0, got {force_std!r}")
+    model, layout = group.model, group.layout
+    rng = np.random.default_rng(seed)
+    limits = layout.force_limits
+    loss = group.grasp_loss
+    ends = []
+    for start in group.starts:
+        data = mujoco.MjData(model)
+        data.qpos[:], data.qvel[:], data.ctrl[:] = start.qpos, start.qvel, start.ctrl
+        if model.na:
+            data.act[:] = start.act
+        data.mocap_pos[:], data.mocap_quat[:] = start.mocap_pos, start.mocap_quat
+        flags = model.opt.disableflags
+        model.opt.disableflags = flags | int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
+        try:  # dm_control's reset forward pass runs with actuation disabled
+            mujoco.mj_forward(model, data)
+        finally:
+            model.opt.disableflags = flags
+        data.ctrl[layout.actuator_ids] = np.clip(start.joint_forces, -limits, limits)
+        last = len(start.wrist_positions) - 1
+        sample, steps = 0, 0
+        while True:
+            for _ in range(group.control_substeps):
+                sample = min(sample + 1, last)
+                data.mocap_pos[layout.mocap_id] = start.wrist_positions[sample]
+                data.mocap_quat[layout.mocap_id] = start.wrist_quaternions[sample]
+                if force_std > 0:
+                    data.qfrc_applied[:] = rng.normal(0.0, force_std, model.nv)
+                mujoco.mj_step2(model, data)
+                mujoco.mj_step1(model, data)
+            steps += 1
+            wrist_mat = data.xmat[layout.wrist_body_id].reshape(3, 3)
+            offset = data.xpos[layout.object_body_id] - data.xpos[layout.wrist_body_id]
+            rel_mat = wrist_mat.T @ data.xmat[layout.object_body_id].reshape(3, 3)
+            displacement = float(np.linalg.norm(wrist_mat.T @ offset - start.initial_rel_pos))
+            cosine = (np.trace(start.initial_rel_mat.T @ rel_mat) - 1.0) / 2.0
+            if loss.is_lost(displacement, math.acos(float(np.clip(cosine, -1.0, 1.0)))):
+                break
+            if data.time >= start.duration - 1e-9:
+                break
+        ends.append(steps)
+    return np.array(ends)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m grab_suite.batched.agreement``: the comparison on one group per object."""
     import argparse
@@ -232,7 +296,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--reference-noise",
+        default="",
+        help="comma-separated joint-force noise levels (N*m): how many baseline ends move in C "
+        "MuJoCo itself under that noise, for reference",
+    )
     args = parser.parse_args(argv)
+    if args.reference_noise and args.std != 0:
+        parser.error("--reference-noise compares baseline ends: it needs --std 0")
     groups = grasp_groups("all", args.task, split=args.split, action_mode="residual")
     firsts = {}
     for group in groups:
@@ -250,6 +322,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if len(values):
             p99 = float(np.percentile(values, 99))
             print(f"| first {result.early_steps} steps: {key}_p99 | {p99:.3g} |")
+    for level in filter(None, args.reference_noise.split(",")):
+        ends = np.concatenate(
+            [cpu_baseline_ends(g, force_std=float(level), seed=args.seed) for g in chosen]
+        )
+        equal = np.mean(ends == result.cpu_steps)
+        print(f"| C MuJoCo under joint-force noise {level} N*m: ends equal | {equal:.6g} |")
     return 0
 
 
