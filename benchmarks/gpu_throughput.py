@@ -7,14 +7,16 @@ For each number of worlds B, the largest grasp group of the train split is
 stepped B worlds at a time under the constant-force baseline (zero residual
 actions; finished worlds reset to their next episode as they end), with the
 slip prediction (``stabilize_constant``: the full preset, ``fast``
-prediction) and without (``stabilize_constant_noslip``), side by side in
-this one run. Each is timed over ``--steps`` control steps after three
-untimed ones (kernel compilation and graph capture); a world's control step
-is 10 physics steps. Then PPO end to end (``BatchedCollector`` and the PPO
+prediction, on each episode's own schedule and on the ``aligned`` one) and
+without (``stabilize_constant_noslip``), side by side in this one run.
+Each is timed over ``--steps`` control steps after three untimed ones
+(kernel compilation and graph capture); a world's control step is 10
+physics steps. Then PPO end to end (``BatchedCollector`` and the PPO
 learner, grip actions, slip on) at the largest B that ran, on one group per
 256 worlds (the same ones every batch: the steady state, after one untimed
 batch), for ``--ppo-batches`` batches of 32 steps per world, and the
-thesis's budget of 500 x 16,384 steps at that rate.
+thesis's budget of 500 x 16,384 steps at that rate, with the aligned branch
+schedule and then the episode one.
 
 The figures go to stdout as a table and to ``--json``. Sizes whose turn comes
 after ``--budget-s`` seconds are skipped (and listed), so that the script ends
@@ -41,22 +43,31 @@ TASKS = {"slip": "stabilize_constant", "noslip": "stabilize_constant_noslip"}
 THESIS_STEPS = 500 * 16384  # thesis Sec. 3.11: 500 batches of 16,384 steps
 
 
-def _env_rate(group, worlds: int, device: str, steps: int) -> dict[str, float]:
+def _env_rate(
+    group, worlds: int, device: str, steps: int, schedule: str = "episode"
+) -> dict[str, float]:
     from grab_suite.batched import BatchedGraspEnv
 
-    env = BatchedGraspEnv(group, worlds, device=device, seed=0)
+    env = BatchedGraspEnv(group, worlds, device=device, seed=0, branch_schedule=schedule)
     env.reset()
     action = torch.zeros(worlds, env.action_size, device=env.torch_device)
     for _ in range(3):  # compile, then capture
         env.step(action)
     _synchronize(env.torch_device)
+    branch = env.slip_branch
+    rollouts = branch.rollouts if branch is not None else 0
     began = time.perf_counter()
     episodes = 0
     for _ in range(steps):
         episodes += len(env.step(action).metrics)
     _synchronize(env.torch_device)
     elapsed = time.perf_counter() - began
-    return {"steps_per_s": worlds * steps / elapsed, "seconds": elapsed, "episodes": episodes}
+    return {
+        "steps_per_s": worlds * steps / elapsed,
+        "seconds": elapsed,
+        "episodes": episodes,
+        "rollouts_per_step": (branch.rollouts - rollouts) / steps if branch is not None else 0.0,
+    }
 
 
 def _cpu_suite_rate(group, steps: int) -> float:
@@ -76,7 +87,9 @@ def _cpu_suite_rate(group, steps: int) -> float:
     return steps / (time.perf_counter() - began)
 
 
-def _ppo_rate(groups, worlds: int, device: str, batches: int) -> dict[str, float]:
+def _ppo_rate(
+    groups, worlds: int, device: str, batches: int, schedule: str = "episode"
+) -> dict[str, float]:
     import acme
 
     from grab_suite.agents.ppo import get_config
@@ -105,6 +118,7 @@ def _ppo_rate(groups, worlds: int, device: str, batches: int) -> dict[str, float
         action_space="grip",
         device=device,
         groups_per_batch=per_batch,
+        branch_schedule=schedule,
     )
     with tempfile.TemporaryDirectory() as folder:
         train(None, config, folder, num_batches=1, collector=collector, progress=False)
@@ -124,6 +138,7 @@ def _ppo_rate(groups, worlds: int, device: str, batches: int) -> dict[str, float
         "seconds": elapsed,
         "worlds": worlds,
         "groups_per_batch": collector.groups_per_batch,
+        "branch_schedule": schedule,
     }
 
 
@@ -173,8 +188,11 @@ def main(argv: list[str] | None = None) -> int:
         + ", ".join(f"{k} {v:.0f} steps/s" for k, v in results["cpu_suite_steps_per_s"].items())
     )
     largest = None
-    print(f"| B | no slip steps/s | slip steps/s | slip / no slip |   ({device})")
-    print("|---|---|---|---|")
+    print(
+        f"| B | no slip steps/s | slip steps/s | slip / no slip | slip, aligned schedule "
+        f"steps/s | aligned / episode | rollouts per step, episode / aligned |   ({device})"
+    )
+    print("|---|---|---|---|---|---|---|")
     for b in worlds:
         if time.perf_counter() - began > args.budget_s:
             results["skipped"].append(b)
@@ -182,13 +200,17 @@ def main(argv: list[str] | None = None) -> int:
         row = {"worlds": b}
         for name in ("noslip", "slip"):
             row[name] = _env_rate(groups[name][0], b, device, args.steps)
+        row["slip_aligned"] = _env_rate(groups["slip"][0], b, device, args.steps, "aligned")
         ratio = row["noslip"]["steps_per_s"] / row["slip"]["steps_per_s"]
         row["noslip_over_slip_time"] = 1.0 / ratio if ratio else math.nan
         results["sizes"].append(row)
         largest = b
+        slip, aligned = row["slip"], row["slip_aligned"]
         print(
-            f"| {b} | {row['noslip']['steps_per_s']:.0f} | {row['slip']['steps_per_s']:.0f} | "
-            f"{row['slip']['steps_per_s'] / row['noslip']['steps_per_s']:.2f} |"
+            f"| {b} | {row['noslip']['steps_per_s']:.0f} | {slip['steps_per_s']:.0f} | "
+            f"{slip['steps_per_s'] / row['noslip']['steps_per_s']:.2f} | "
+            f"{aligned['steps_per_s']:.0f} | {aligned['steps_per_s'] / slip['steps_per_s']:.2f} | "
+            f"{slip['rollouts_per_step']:.2f} / {aligned['rollouts_per_step']:.2f} |"
         )
         sys.stdout.flush()
     if args.ppo_batches > 0 and largest is not None:
@@ -196,13 +218,18 @@ def main(argv: list[str] | None = None) -> int:
             results["ppo"] = None
             print("PPO skipped: over the time budget")
         else:
-            ppo = _ppo_rate(groups["slip"], largest, device, args.ppo_batches)
-            ppo["thesis_budget_minutes"] = THESIS_STEPS / ppo["steps_per_s"] / 60.0
-            results["ppo"] = ppo
-            print(
-                f"PPO end to end, B={largest}: {ppo['steps_per_s']:.0f} steps/s; the thesis's "
-                f"8.2M steps would take {ppo['thesis_budget_minutes']:.1f} min"
-            )
+            for schedule in ("aligned", "episode"):  # the trainer's fast option first
+                if time.perf_counter() - began > args.budget_s:
+                    print(f"PPO ({schedule} schedule) skipped: over the time budget")
+                    continue
+                ppo = _ppo_rate(groups["slip"], largest, device, args.ppo_batches, schedule)
+                ppo["thesis_budget_minutes"] = THESIS_STEPS / ppo["steps_per_s"] / 60.0
+                results["ppo" if schedule == "episode" else "ppo_aligned"] = ppo
+                print(
+                    f"PPO end to end, B={largest}, {schedule} branch schedule: "
+                    f"{ppo['steps_per_s']:.0f} steps/s; the thesis's 8.2M steps would take "
+                    f"{ppo['thesis_budget_minutes']:.1f} min"
+                )
     results["wall_s"] = time.perf_counter() - began
     if results["skipped"]:
         print(f"skipped (time budget): B = {results['skipped']}")

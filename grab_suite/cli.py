@@ -619,6 +619,7 @@ _SPEC_FLAGS = (
     "slip_horizon",
     "slip_prediction",
     "backend",
+    "branch_schedule",
 )
 
 
@@ -985,6 +986,14 @@ def _parser() -> argparse.ArgumentParser:
         "--device",
         default="cpu",
         help="the warp backend's Warp device: cpu (default), cuda or cuda:N",
+    )
+    p.add_argument(
+        "--branch-schedule",
+        default=None,
+        choices=("episode", "aligned"),
+        help="the warp backend's slip branches: on each episode's own steps as the CPU suite "
+        "(default), or on the same steps for all worlds, a fraction of the cost "
+        "(docs/batched.md)",
     )
     p.add_argument(
         "--num-envs",

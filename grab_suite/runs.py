@@ -50,6 +50,7 @@ from grab_suite.agents.ppo import (
 )
 from grab_suite.agents.ppo.training import check_run_dir, read_config, resume_point
 from grab_suite.agents.ppo.training import train as ppo_train
+from grab_suite.batched.groups import BRANCH_SCHEDULES
 from grab_suite.observables import resolve_prediction
 from grab_suite.tasks import DEFAULT_SLIP_HORIZON
 from grab_suite.wrappers import FingerGripAction, ReflexGripAction
@@ -106,6 +107,9 @@ class RunSpec:
         composer environments) or ``warp`` (``grab_suite.batched``: many
         worlds at once on MuJoCo Warp, a GPU or Warp's CPU device). The
         policy and its evaluation are the same for both.
+      branch_schedule: The warp backend's slip branch schedule
+        (``BatchedGraspEnv``): ``episode`` (the CPU suite's) or ``aligned``
+        (all worlds' branches on the same steps: a fraction of the rollouts).
     """
 
     domain: str = "all"
@@ -118,11 +122,22 @@ class RunSpec:
     slip_branch: str = "exact"
     slip_prediction: str = "fast"
     backend: str = "cpu"
+    branch_schedule: str = "episode"
 
     def __post_init__(self) -> None:
         resolve_prediction(self.slip_prediction)  # ValueError naming the presets
         if self.backend not in BACKENDS:
             raise ValueError(f"unknown backend {self.backend!r}; valid: {', '.join(BACKENDS)}")
+        if self.branch_schedule not in BRANCH_SCHEDULES:
+            raise ValueError(
+                f"unknown branch_schedule {self.branch_schedule!r}; valid: "
+                f"{', '.join(BRANCH_SCHEDULES)}"
+            )
+        if self.branch_schedule != "episode" and self.backend != "warp":
+            raise ValueError(
+                f"branch_schedule={self.branch_schedule!r} is the warp backend's; the cpu "
+                "backend predicts on each episode's own steps"
+            )
         if self.action_space not in ACTION_SPACES:
             raise ValueError(
                 f"unknown action_space {self.action_space!r}; valid: {', '.join(ACTION_SPACES)}"
@@ -646,7 +661,12 @@ def _batched_collector(
     )
     environment_spec = acme.make_environment_spec(make_env(spec))
     return BatchedCollector(
-        groups, config, environment_spec, action_space=spec.action_space, device=device
+        groups,
+        config,
+        environment_spec,
+        action_space=spec.action_space,
+        device=device,
+        branch_schedule=spec.branch_schedule,
     )
 
 

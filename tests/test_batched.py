@@ -1,5 +1,6 @@
 """The batched backend (MuJoCo Warp, CPU device) against the CPU suite, and on its own."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -154,6 +155,49 @@ def test_resets_leave_the_other_worlds_alone_and_runs_repeat(task, groups, slip_
     assert resets >= 1  # the other worlds did reset meanwhile
 
 
+def _slip_columns(settings):
+    start = 0
+    for name, spec in settings._asdict().items():
+        if name == "slip_prediction":
+            return slice(start, start + presets.SIZES[name])
+        start += presets.SIZES[name] if spec.enabled else 0
+    raise AssertionError("no slip_prediction in the preset")
+
+
+def test_the_aligned_branch_schedule_makes_a_fraction_of_the_rollouts(slip_groups):
+    """``aligned``: every world's branch on every 4th step (``fast``), one rollout for all."""
+    group = max(slip_groups, key=len)
+    columns = _slip_columns(group.observation_settings)
+    own = BatchedGraspEnv(group, 4, seed=6)
+    aligned = BatchedGraspEnv(group, 4, seed=6, branch_schedule="aligned")
+    rest = torch.ones(own.observation_size, dtype=torch.bool)
+    rest[columns] = False
+    every = aligned.slip_branch.every
+    assert every == 4 and aligned.slip_branch.schedule == "aligned"
+    assert own.slip_branch.schedule == "episode"
+    assert torch.equal(own.reset(), aligned.reset())
+    rng = np.random.default_rng(1)
+    in_phase, late, steps = True, 0, 48
+    for k in range(1, steps + 1):
+        action = rng.normal(0.0, 0.1, (4, 20))
+        a, b = own.step(action), aligned.step(action)
+        assert torch.equal(a.ended, b.ended)
+        if bool(b.ended.any()) and k % every:
+            in_phase = False  # an episode began between branch steps
+            # It reads "none" until the next branch step.
+            assert torch.all(b.observation[b.ended][:, columns] == 1.0)
+            late += int(b.ended.sum())
+        if in_phase:  # every episode began on a branch step: the same predictions
+            assert torch.equal(a.observation, b.observation)
+        # Only the slip predictions differ from the episode schedule's.
+        assert torch.equal(a.observation[:, rest], b.observation[:, rest])
+    assert not in_phase and late >= 1
+    assert aligned.slip_branch.rollouts <= 1 + steps // every
+    assert own.slip_branch.rollouts > aligned.slip_branch.rollouts
+    with pytest.raises(ValueError, match="branch_schedule"):
+        BatchedGraspEnv(group, 1, branch_schedule="sometimes")
+
+
 def test_an_episode_reports_the_cpu_tasks_metrics(groups):
     group = groups[0]
     env = BatchedGraspEnv(group, 2, seed=0)
@@ -233,6 +277,8 @@ def test_a_warp_run_the_backend_cannot_train_is_refused_before_writing(tmp_path)
     reflex = RunSpec(domain="sphere_large", action_space="reflex_grip", backend="warp")
     with pytest.raises(ValueError, match="grip or joint"):
         train_run(tmp_path / "run", reflex, num_batches=1, progress=False)
+    with pytest.raises(ValueError, match="the warp backend's"):
+        RunSpec(domain="sphere_large", branch_schedule="aligned")
     cpu = RunSpec(domain="sphere_large")
     with pytest.raises(ValueError, match="backend is cpu"):
         train_run(tmp_path / "run", cpu, num_batches=1, progress=False, device="cuda")
@@ -270,7 +316,7 @@ TINY = {"batch_size": 128, "num_envs": 4, "num_minibatches": 2, "num_epochs": 1}
 @pytest.mark.slow
 def test_warp_training_repeats_resumes_exactly_and_evaluates_on_the_cpu_suite(tmp_path):
     from grab_suite.agents.ppo.training import load_policy, read_metrics
-    from grab_suite.runs import RunSpec, ValidationSettings, make_env, train_run
+    from grab_suite.runs import RunSpec, ValidationSettings, load_run_spec, make_env, train_run
 
     spec = RunSpec(
         domain="sphere_large", task="stabilize_constant", action_space="grip", backend="warp"
@@ -296,6 +342,12 @@ def test_warp_training_repeats_resumes_exactly_and_evaluates_on_the_cpu_suite(tm
     observation = networks.flatten(env.reset().observation)
     action = networks.to_env_action(networks.action_mean(observation[None]))[0]
     assert action.shape == (5,) and env.step(action).reward == 1.0
+    # The aligned branch schedule is the run's: a resume keeps it.
+    aligned = dataclasses.replace(spec, branch_schedule="aligned")
+    train_run(tmp_path / "c", aligned, num_batches=1, progress=False, validation=off, **TINY)
+    assert load_run_spec(tmp_path / "c") == aligned
+    with pytest.raises(ValueError, match="branch_schedule"):
+        train_run(tmp_path / "c", spec, num_batches=2, progress=False, resume=True, **TINY)
 
 
 def test_captured_graphs_give_the_same_numbers(slip_groups):

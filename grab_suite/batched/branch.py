@@ -17,6 +17,20 @@ times carried in between less the time elapsed, and "none" without a
 branch while no segment touches the object (``skip_without_contact``).
 Worlds out of phase share the branch rollouts: a rollout is made when any
 world is due, and only the due worlds take its times.
+
+Once episodes have ended at different steps, some world is due on almost
+every step (and a step whose episodes end makes a second rollout, for the
+new episodes' first observations), so the rollouts cost ``every`` times more
+than the schedule asks. The ``aligned`` schedule (``SCHEDULES``) is the
+trainer's alternative: every world's branch runs on the same steps, every
+``every``-th step of the environment, one rollout for all (made after that
+step's resets, so that it serves the new episodes too); between them each
+world carries its times less the time elapsed, and an episode that starts
+between them reads "none" (1) until the next, at most ``every - 1`` steps
+after its start. The CPU suite predicts on each episode's own steps
+(``episode``, the default), so a policy trained on ``aligned`` sees a first
+prediction up to ``every - 1`` steps late, and an episode's last
+observation carries its times where the CPU suite's may branch.
 """
 
 from __future__ import annotations
@@ -31,8 +45,8 @@ import numpy as np
 import torch
 
 from grab_suite.batched.env import place_wrist
+from grab_suite.batched.groups import BRANCH_SCHEDULES, GraspGroup, check_supported
 from grab_suite.batched.groups import RING as _RING
-from grab_suite.batched.groups import GraspGroup, check_supported
 
 try:
     import mujoco_warp as mjw
@@ -42,7 +56,9 @@ except ImportError as error:  # the optional extra
         f"the batched backend needs MuJoCo Warp: pip install -e '.[warp]' ({error})"
     ) from None
 
-__all__ = ["SlipBranch"]
+__all__ = ["SCHEDULES", "SlipBranch"]
+
+SCHEDULES = BRANCH_SCHEDULES  # when the worlds' branches run (module docstring)
 
 
 @wp.kernel
@@ -98,8 +114,12 @@ class SlipBranch:
         torch_device: torch.device,
         graphs: Any = None,
         velocities: tuple[wp.array, wp.array] | None = None,
+        schedule: str = "episode",
     ) -> None:
+        if schedule not in SCHEDULES:
+            raise ValueError(f"unknown branch schedule {schedule!r}; valid: {', '.join(SCHEDULES)}")
         check_supported(group.config)
+        self._schedule = schedule
         config = group.config
         prediction = config.slip_prediction
         self._factor = prediction.timestep_factor
@@ -151,6 +171,15 @@ class SlipBranch:
     def segments(self) -> int:
         return self._segments
 
+    @property
+    def every(self) -> int:
+        """Control steps between a world's branches (the prediction preset's ``every``)."""
+        return self._every
+
+    @property
+    def schedule(self) -> str:
+        return self._schedule
+
     def start(self, worlds: torch.Tensor) -> None:
         """New episodes in ``worlds`` (a (B,) mask): no past, no carried prediction.
 
@@ -173,23 +202,30 @@ class SlipBranch:
             outputs=[self._ring_wp],
         )
 
-    def predict(self, worlds: torch.Tensor, wrist_index: torch.Tensor) -> torch.Tensor:
+    def predict(
+        self, worlds: torch.Tensor, wrist_index: torch.Tensor, branch_step: bool = True
+    ) -> torch.Tensor:
         """(B, N) normalised times to slip for ``worlds`` (a mask; the others read 1).
 
         Args:
           worlds: Where a prediction is wanted (the others are left out of the schedule).
           wrist_index: (B,) each world's wrist index (``MocapWrist.index``).
+          branch_step: The ``aligned`` schedule's: whether this is one of the
+            environment's branch steps (the ``episode`` schedule ignores it).
         """
         index = wrist_index.to(torch.long)
-        elapsed = index - self._carried_at
-        carried = (
-            worlds
-            & (self._every > 1)
-            & (self._carried_at >= 0)
-            & (elapsed >= 0)
-            & (elapsed < self._every * self._substeps)
-        )
-        due = worlds & ~carried
+        if self._schedule == "aligned":
+            due = worlds if branch_step else torch.zeros_like(worlds)
+        else:
+            elapsed = index - self._carried_at
+            carried = (
+                worlds
+                & (self._every > 1)
+                & (self._carried_at >= 0)
+                & (elapsed >= 0)
+                & (elapsed < self._every * self._substeps)
+            )
+            due = worlds & ~carried
         present = self._ring[torch.arange(len(index)), self._count % _RING]  # (B, N)
         touching = present < 0.0
         branch = due & (touching.any(dim=1) if self._skip else torch.ones_like(due))
@@ -201,7 +237,8 @@ class SlipBranch:
         self._carried_at = torch.where(due, index, self._carried_at)
         left = torch.clamp(self._carried - (index - self._carried_at)[:, None], min=0.0)
         times = torch.where(self._carried < horizon, left / horizon, 1.0)
-        return torch.where(worlds[:, None], times, 1.0).to(torch.float32)
+        predicted = worlds & (self._carried_at >= 0)  # aligned: none before the first branch
+        return torch.where(predicted[:, None], times, 1.0).to(torch.float32)
 
     def _branch_steps(self) -> torch.Tensor:
         """(B, N) physics steps to the first detected slip in each world's branch (H: none)."""

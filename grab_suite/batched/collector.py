@@ -28,6 +28,7 @@ import torch
 from grab_suite.agents.ppo.acting import Batch, derive_seed
 from grab_suite.agents.ppo.config import PPOConfig
 from grab_suite.agents.ppo.networks import make_networks
+from grab_suite.batched.branch import SCHEDULES
 from grab_suite.batched.env import BatchedGraspEnv
 from grab_suite.batched.groups import GraspGroup
 from grab_suite.observables import presets as obs_presets
@@ -70,6 +71,8 @@ class BatchedCollector:
       grip_scale: ``FingerGripAction``'s scale.
       cache_size: Environments kept between batches (each holds its worlds'
         two Warp ``Data`` and captured graphs); the least recently used go first.
+      branch_schedule: The environments' slip branch schedule
+        (``BatchedGraspEnv``): ``episode``, as the CPU suite, or ``aligned``.
     """
 
     def __init__(
@@ -83,7 +86,13 @@ class BatchedCollector:
         groups_per_batch: int | None = None,
         grip_scale: float = DEFAULT_GRIP_SCALE,
         cache_size: int = 64,
+        branch_schedule: str = "episode",
     ) -> None:
+        if branch_schedule not in SCHEDULES:
+            raise ValueError(
+                f"unknown branch_schedule {branch_schedule!r}; valid: {', '.join(SCHEDULES)}"
+            )
+        self._branch_schedule = branch_schedule
         if action_space not in ACTION_SPACES:
             raise ValueError(
                 f"the batched backend's action spaces are {', '.join(ACTION_SPACES)}, "
@@ -170,7 +179,11 @@ class BatchedCollector:
         env = self._envs.get(key)
         if env is None:
             env = BatchedGraspEnv(
-                self._groups[group], worlds, device=self._device, record_metrics=False
+                self._groups[group],
+                worlds,
+                device=self._device,
+                record_metrics=False,
+                branch_schedule=self._branch_schedule,
             )
             self._envs[key] = env
             while len(self._envs) > self._cache_size:

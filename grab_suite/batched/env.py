@@ -215,6 +215,11 @@ class BatchedGraspEnv:
         Default: on a GPU.
       record_metrics: Give each ended episode's metrics (a dict per episode,
         made on the host); a trainer that needs none saves that.
+      branch_schedule: When the slip branch runs (``branch.SCHEDULES``):
+        ``episode``, on each episode's own steps as the CPU suite does, or
+        ``aligned``, on every ``every``-th step of the environment for all
+        worlds at once (``every`` times fewer rollouts; a new episode reads no
+        prediction until the next of those steps).
     """
 
     def __init__(
@@ -228,7 +233,14 @@ class BatchedGraspEnv:
         njmax: int | None = None,
         capture: bool | None = None,
         record_metrics: bool = True,
+        branch_schedule: str = "episode",
     ) -> None:
+        from grab_suite.batched.branch import SCHEDULES
+
+        if branch_schedule not in SCHEDULES:
+            raise ValueError(
+                f"unknown branch_schedule {branch_schedule!r}; valid: {', '.join(SCHEDULES)}"
+            )
         if type(num_worlds) is not int or num_worlds < 1:
             raise ValueError(f"num_worlds must be an integer >= 1, got {num_worlds!r}")
         settings = group.observation_settings
@@ -359,16 +371,30 @@ class BatchedGraspEnv:
                     self._torch_device,
                     self._graphs,
                     (self._cvel_before, self._cdof_dot_before),
+                    schedule=branch_schedule,
                 )
+        self._control_step = 0  # since reset(): the aligned branch schedule's clock
         self._observation_size = sum(
             obs_presets.SIZES[g] for g, spec in settings._asdict().items() if spec.enabled
         )
+        start = 0
+        self._slip_columns = slice(0, 0)  # the slip prediction's observation columns
+        for name, spec in settings._asdict().items():
+            if spec.enabled:
+                if name == "slip_prediction":
+                    self._slip_columns = slice(start, start + obs_presets.SIZES[name])
+                start += obs_presets.SIZES[name]
 
     # -- properties -----------------------------------------------------------
 
     @property
     def group(self) -> GraspGroup:
         return self._group
+
+    @property
+    def slip_branch(self) -> Any:
+        """The ``branch.SlipBranch`` of a slip-predicting preset (its ``rollouts``), or None."""
+        return self._branch
 
     @property
     def num_worlds(self) -> int:
@@ -450,6 +476,7 @@ class BatchedGraspEnv:
             )
         everything = torch.ones(self._num_worlds, dtype=torch.bool, device=self._torch_device)
         self._start(everything, self._to_device(chosen, torch.long))
+        self._control_step = 0
         return self._observe()
 
     def _step(self, action: torch.Tensor | np.ndarray) -> BatchedStep:
@@ -488,17 +515,34 @@ class BatchedGraspEnv:
         terminated = lost | diverged
         truncated = ~terminated & (self._steps >= self._done_at_t[episode])
         discount = torch.where(terminated, 0.0, 1.0).to(torch.float64)
-        observation = self._observe()
+        self._control_step += 1
         ended = terminated | truncated
+        any_ended = bool(ended.any())
+        branch_step = self._branch_step()
+        # The aligned schedule, on a branch step where episodes end: one rollout
+        # after the resets serves every world, new episodes too, and the ended
+        # episodes' last observations carry their times.
+        after_resets = any_ended and branch_step is True
+        observation = self._observe(branch_step=False if after_resets else branch_step)
         final = observation
         metrics: tuple[dict[str, Any], ...] = ()
         final_metrics = self.episode_metrics()
-        if bool(ended.any()):
+        if any_ended:
             if self._record_metrics:
                 metrics = self._metrics(ended)
             final = observation.clone()
             self._start(ended, self._to_device(self._draw(int(ended.sum())), torch.long))
-            observation = torch.where(ended[:, None], self._observe(ended), observation)
+            if after_resets:
+                # The others keep what they read before the resets (whose forward
+                # pass, actuation disabled, zeroes their motor forces) and take
+                # their new times to slip.
+                new = self._observe(branch_step=True)
+                observation = torch.where(ended[:, None], new, observation)
+                columns = self._slip_columns
+                observation[:, columns] = new[:, columns]
+            else:  # aligned between branch steps: the new episodes read "none"
+                new = self._observe(ended, branch_step=False)
+                observation = torch.where(ended[:, None], new, observation)
         return BatchedStep(
             observation=observation,
             reward=reward,
@@ -693,11 +737,21 @@ class BatchedGraspEnv:
             outputs=[self._force_wp],
         )
 
-    def _observe(self, worlds: torch.Tensor | None = None) -> torch.Tensor:
+    def _branch_step(self) -> bool | None:
+        """Whether the aligned schedule branches on this step (None: another schedule)."""
+        branch = self._branch
+        if branch is None or branch.schedule != "aligned":
+            return None
+        return self._control_step % branch.every == 0
+
+    def _observe(
+        self, worlds: torch.Tensor | None = None, branch_step: bool | None = None
+    ) -> torch.Tensor:
         """(B, D) the observation; ``worlds`` (a mask, default all): where it is taken.
 
         The slip prediction is made (or carried) only for ``worlds``; the
-        other values are read for every world.
+        other values are read for every world. ``branch_step``: whether the
+        aligned schedule branches now (None: ``_branch_step``).
         """
         v, layout = self._views, self._layout
         b = self._num_worlds
@@ -720,7 +774,9 @@ class BatchedGraspEnv:
             if worlds is None:
                 worlds = torch.ones(b, dtype=torch.bool, device=self._torch_device)
             with self._scope():
-                groups["slip_prediction"] = self._branch.predict(worlds, self._index)
+                if branch_step is None:
+                    branch_step = bool(self._branch_step())
+                groups["slip_prediction"] = self._branch.predict(worlds, self._index, branch_step)
         parts = [groups[g] for g, spec in self._settings._asdict().items() if spec.enabled]
         return torch.cat(parts, dim=1)
 

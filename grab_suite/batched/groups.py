@@ -27,6 +27,7 @@ from grab_suite.tasks.config import GraspLoss, TaskConfig
 from grab_suite.tasks.grasp_stability import ReplayLayout, ReplayStart
 
 __all__ = [
+    "BRANCH_SCHEDULES",
     "RING",
     "SUPPORTED_PRESETS",
     "GraspGroup",
@@ -39,6 +40,9 @@ __all__ = [
 # The observation presets the batched backend makes (``full``'s slip prediction
 # by ``grab_suite.batched.branch``); ``full_plus`` needs the branch's grasp-loss test.
 SUPPORTED_PRESETS = ("full", "no_slip", "proprio_only")
+# When the batched slip branch runs (``grab_suite.batched.branch``): on each
+# episode's own steps, as the CPU suite, or on the environment's, all worlds at once.
+BRANCH_SCHEDULES = ("episode", "aligned")
 # Live rows of contact distances kept per world: a power of two above any
 # coarse past a supported preset reads (timestep_factor x history_samples + 1).
 RING = 128
