@@ -95,11 +95,11 @@ def test_c_mujoco_moves_as_many_ends_under_a_tiny_joint_force_noise(groups, agre
     """How far a grasp's end step can be held: C MuJoCo against itself.
 
     Replayed directly, C MuJoCo ends every episode where the CPU suite does. A
-    Gaussian generalised force of 1e-5 N*m at every physics step (round-off
-    far below a float32 contact force's; Warp's constraint forces differ from
-    C's by about 1e-3 N) moves 3 to 6 of the 81 ends with seeds 0-2, as many
-    as float32 Warp moves (5): termination steps are that sensitive, whatever
-    the backend (docs/batched.md).
+    Gaussian generalised force of 1e-5 N*m at every physics step (Warp's
+    constraint forces differ from C's by about 1e-3 N) moves 3 to 6 of the 81
+    ends with seeds 0-2, as many as float32 Warp moves (5): termination steps
+    are that sensitive. On the larger train split Warp moves more than that
+    noise does (docs/batched.md); this guards the validation figure.
     """
     exact = np.concatenate([cpu_baseline_ends(g) for g in groups])
     assert np.array_equal(exact, agreement.cpu_steps)
