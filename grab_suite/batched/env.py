@@ -540,7 +540,7 @@ class BatchedGraspEnv:
                 observation = torch.where(ended[:, None], new, observation)
                 columns = self._slip_columns
                 observation[:, columns] = new[:, columns]
-            else:  # aligned between branch steps: the new episodes read "none"
+            else:  # the episode schedule branches for the new episodes; aligned, they read none
                 new = self._observe(ended, branch_step=False)
                 observation = torch.where(ended[:, None], new, observation)
         return BatchedStep(
