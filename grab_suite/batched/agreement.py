@@ -25,7 +25,7 @@ from collections.abc import Mapping, Sequence
 import mujoco
 import numpy as np
 
-from grab_suite.batched.groups import GraspGroup
+from grab_suite.batched.groups import GraspGroup, observation_slices
 from grab_suite.observables import presets as obs_presets
 
 __all__ = ["Agreement", "cpu_agreement", "cpu_baseline_ends"]
@@ -113,16 +113,6 @@ class Agreement:
         return out
 
 
-def _group_slices(settings: obs_presets.ObservationSettings) -> dict[str, slice]:
-    slices, start = {}, 0
-    for name, spec in settings._asdict().items():
-        if spec.enabled:
-            size = obs_presets.SIZES[name]
-            slices[name] = slice(start, start + size)
-            start += size
-    return slices
-
-
 def cpu_agreement(
     groups: Sequence[GraspGroup],
     *,
@@ -151,7 +141,7 @@ def cpu_agreement(
     slip_batched: list[np.ndarray] = []
     for group in groups:
         settings = group.observation_settings
-        slices = _group_slices(settings)
+        slices = observation_slices(settings)
         kwargs = dict(group.task_kwargs, episodes=list(group.episodes), random=0)
         cpu = suite.load(group.key[1], group.task, task_kwargs=kwargs)
         references = []

@@ -21,7 +21,7 @@ world is due, and only the due worlds take its times.
 Once episodes have ended at different steps, some world is due on almost
 every step (and a step whose episodes end makes a second rollout, for the
 new episodes' first observations), so the rollouts cost ``every`` times more
-than the schedule asks. The ``aligned`` schedule (``SCHEDULES``) is the
+than the schedule asks. The ``aligned`` schedule (``groups.BRANCH_SCHEDULES``) is the
 trainer's alternative: every world's branch runs on the same steps, every
 ``every``-th step of the environment, one rollout for all (made after that
 step's resets, so that it serves the new episodes too); between them each
@@ -56,9 +56,7 @@ except ImportError as error:  # the optional extra
         f"the batched backend needs MuJoCo Warp: pip install -e '.[warp]' ({error})"
     ) from None
 
-__all__ = ["SCHEDULES", "SlipBranch"]
-
-SCHEDULES = BRANCH_SCHEDULES  # when the worlds' branches run (module docstring)
+__all__ = ["SlipBranch"]
 
 
 @wp.kernel
@@ -116,8 +114,10 @@ class SlipBranch:
         velocities: tuple[wp.array, wp.array] | None = None,
         schedule: str = "episode",
     ) -> None:
-        if schedule not in SCHEDULES:
-            raise ValueError(f"unknown branch schedule {schedule!r}; valid: {', '.join(SCHEDULES)}")
+        if schedule not in BRANCH_SCHEDULES:
+            raise ValueError(
+                f"unknown branch schedule {schedule!r}; valid: {', '.join(BRANCH_SCHEDULES)}"
+            )
         check_supported(group.config)
         self._schedule = schedule
         config = group.config

@@ -28,7 +28,6 @@ import torch
 from grab_suite.agents.ppo.acting import Batch, derive_seed
 from grab_suite.agents.ppo.config import PPOConfig
 from grab_suite.agents.ppo.networks import make_networks
-from grab_suite.batched.branch import SCHEDULES
 from grab_suite.batched.env import BatchedGraspEnv
 from grab_suite.batched.groups import GraspGroup
 from grab_suite.observables import presets as obs_presets
@@ -88,10 +87,6 @@ class BatchedCollector:
         cache_size: int = 64,
         branch_schedule: str = "episode",
     ) -> None:
-        if branch_schedule not in SCHEDULES:
-            raise ValueError(
-                f"unknown branch_schedule {branch_schedule!r}; valid: {', '.join(SCHEDULES)}"
-            )
         self._branch_schedule = branch_schedule
         if action_space not in ACTION_SPACES:
             raise ValueError(

@@ -39,7 +39,14 @@ import mujoco
 import numpy as np
 import torch
 
-from grab_suite.batched.groups import SUPPORTED_PRESETS, GraspGroup, check_supported, group_arrays
+from grab_suite.batched.groups import (
+    BRANCH_SCHEDULES,
+    SUPPORTED_PRESETS,
+    GraspGroup,
+    check_supported,
+    group_arrays,
+    observation_slices,
+)
 from grab_suite.observables import presets as obs_presets
 from grab_suite.observables.contacts import CONTACT_VALUES
 
@@ -215,7 +222,7 @@ class BatchedGraspEnv:
         Default: on a GPU.
       record_metrics: Give each ended episode's metrics (a dict per episode,
         made on the host); a trainer that needs none saves that.
-      branch_schedule: When the slip branch runs (``branch.SCHEDULES``):
+      branch_schedule: When the slip branch runs (``groups.BRANCH_SCHEDULES``):
         ``episode``, on each episode's own steps as the CPU suite does, or
         ``aligned``, on every ``every``-th step of the environment for all
         worlds at once (``every`` times fewer rollouts; a new episode reads no
@@ -235,11 +242,9 @@ class BatchedGraspEnv:
         record_metrics: bool = True,
         branch_schedule: str = "episode",
     ) -> None:
-        from grab_suite.batched.branch import SCHEDULES
-
-        if branch_schedule not in SCHEDULES:
+        if branch_schedule not in BRANCH_SCHEDULES:
             raise ValueError(
-                f"unknown branch_schedule {branch_schedule!r}; valid: {', '.join(SCHEDULES)}"
+                f"unknown branch_schedule {branch_schedule!r}; valid: {', '.join(BRANCH_SCHEDULES)}"
             )
         if type(num_worlds) is not int or num_worlds < 1:
             raise ValueError(f"num_worlds must be an integer >= 1, got {num_worlds!r}")
@@ -377,13 +382,8 @@ class BatchedGraspEnv:
         self._observation_size = sum(
             obs_presets.SIZES[g] for g, spec in settings._asdict().items() if spec.enabled
         )
-        start = 0
-        self._slip_columns = slice(0, 0)  # the slip prediction's observation columns
-        for name, spec in settings._asdict().items():
-            if spec.enabled:
-                if name == "slip_prediction":
-                    self._slip_columns = slice(start, start + obs_presets.SIZES[name])
-                start += obs_presets.SIZES[name]
+        # The slip prediction's observation columns (empty without it).
+        self._slip_columns = observation_slices(settings).get("slip_prediction", slice(0, 0))
 
     # -- properties -----------------------------------------------------------
 

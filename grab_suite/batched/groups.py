@@ -34,6 +34,7 @@ __all__ = [
     "check_supported",
     "grasp_groups",
     "group_arrays",
+    "observation_slices",
 ]
 
 
@@ -205,6 +206,16 @@ def grasp_groups(
 def _copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
     """A model of its own (the environment's cache may free the one it holds)."""
     return copy.copy(model)
+
+
+def observation_slices(settings: obs_presets.ObservationSettings) -> dict[str, slice]:
+    """Each enabled observation group's columns in a ``presets.flatten`` row."""
+    slices, start = {}, 0
+    for name, spec in settings._asdict().items():
+        if spec.enabled:
+            slices[name] = slice(start, start + obs_presets.SIZES[name])
+            start += obs_presets.SIZES[name]
+    return slices
 
 
 def group_arrays(group: GraspGroup) -> dict[str, np.ndarray]:
