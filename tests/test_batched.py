@@ -10,7 +10,7 @@ import torch
 pytest.importorskip("mujoco_warp", reason="the batched backend needs the warp extra")
 
 from grab_suite.batched import BatchedGraspEnv, grasp_groups
-from grab_suite.batched.agreement import cpu_agreement, cpu_baseline_ends
+from grab_suite.batched.agreement import cpu_agreement, cpu_baseline_ends, state_errors
 from grab_suite.observables import presets
 
 TASK = "stabilize_constant_noslip"
@@ -113,6 +113,32 @@ def test_c_mujoco_moves_as_many_ends_under_a_tiny_joint_force_noise(groups, agre
     assert agreement.termination_agreement >= min(shares) - 2 / 81
     with pytest.raises(ValueError, match="force_std"):
         cpu_baseline_ends(groups[0], force_std=math.nan)
+
+
+def test_one_forward_pass_parts_from_c_mujoco_as_float32_and_epa_do(groups):
+    """At the same states both engines find the same contacts; the accelerations part by float32.
+
+    On a sphere grasp (analytic sphere-capsule contacts) the median
+    acceleration error is within a few times what rounding the state to
+    float32 makes in C MuJoCo alone. Capsule-cylinder contacts come from
+    GJK/EPA in both engines, which stops within ``ccd_tolerance`` (1e-6) of a
+    curved surface: their distances and normals differ by more, bounded here.
+    """
+    firsts = {}
+    for group in groups:
+        firsts.setdefault(group.key[1].split("_")[0], group)
+    sphere = state_errors(firsts["sphere"], steps=90)
+    assert len(sphere.steps) == 30
+    assert sphere.contacts_equal.all()
+    assert sphere.dist_error.max() < 1e-7  # m: float32 round-off at the hand's scale
+    assert sphere.normal_error.max() < 1e-4
+    assert np.median(sphere.qacc_error) < 3 * np.median(sphere.qacc_float32_error)
+    cylinder = state_errors(firsts["cylinder"], steps=90)
+    assert cylinder.contacts_equal.mean() >= 0.9
+    assert cylinder.dist_error.max() < 1e-5
+    assert cylinder.normal_error.max() < 0.05
+    with pytest.raises(ValueError, match="episode"):
+        state_errors(firsts["sphere"], episode=len(firsts["sphere"]))
 
 
 def test_slip_predictions_follow_the_cpu_suites_branch(slip_agreement):

@@ -14,6 +14,11 @@ the tests hold them to).
 itself: it replays the baseline (the initial joint forces held) with and
 without a tiny Gaussian joint force at every physics step, the size of the
 round-off a float32 solver makes, and gives the step each episode ends on.
+
+``state_errors`` looks at where the two part within one step: at states of a
+C MuJoCo baseline replay it runs one forward pass in each and compares their
+contacts and accelerations, beside the error that rounding the same state to
+float32 makes in C MuJoCo alone.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ import numpy as np
 from grab_suite.batched.groups import GraspGroup, observation_slices
 from grab_suite.observables import presets as obs_presets
 
-__all__ = ["Agreement", "cpu_agreement", "cpu_baseline_ends"]
+__all__ = ["Agreement", "StateErrors", "cpu_agreement", "cpu_baseline_ends", "state_errors"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,6 +216,37 @@ def cpu_agreement(
     )
 
 
+def _baseline_start(group: GraspGroup, e: int) -> mujoco.MjData:
+    """Episode ``e``'s reset state as the CPU task leaves it, its initial joint forces applied."""
+    model, layout = group.model, group.layout
+    start = group.starts[e]
+    data = mujoco.MjData(model)
+    data.qpos[:], data.qvel[:], data.ctrl[:] = start.qpos, start.qvel, start.ctrl
+    if model.na:
+        data.act[:] = start.act
+    data.mocap_pos[:], data.mocap_quat[:] = start.mocap_pos, start.mocap_quat
+    flags = model.opt.disableflags
+    model.opt.disableflags = flags | int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
+    try:  # dm_control's reset forward pass runs with actuation disabled
+        mujoco.mj_forward(model, data)
+    finally:
+        model.opt.disableflags = flags
+    limits = layout.force_limits
+    data.ctrl[layout.actuator_ids] = np.clip(start.joint_forces, -limits, limits)
+    return data
+
+
+def _baseline_substep(group: GraspGroup, e: int, data: mujoco.MjData, sample: int) -> int:
+    """One physics step of the baseline replay (wrist at its next sample); the new sample."""
+    start, layout = group.starts[e], group.layout
+    sample = min(sample + 1, len(start.wrist_positions) - 1)
+    data.mocap_pos[layout.mocap_id] = start.wrist_positions[sample]
+    data.mocap_quat[layout.mocap_id] = start.wrist_quaternions[sample]
+    mujoco.mj_step2(group.model, data)
+    mujoco.mj_step1(group.model, data)
+    return sample
+
+
 def cpu_baseline_ends(group: GraspGroup, *, force_std: float = 0.0, seed: int = 0) -> np.ndarray:
     """(E,) the control step each of the group's episodes ends on in C MuJoCo, under the baseline.
 
@@ -228,33 +264,16 @@ def cpu_baseline_ends(group: GraspGroup, *, force_std: float = 0.0, seed: int = 
         raise ValueError(f"force_std must be finite and >= 0, got {force_std!r}")
     model, layout = group.model, group.layout
     rng = np.random.default_rng(seed)
-    limits = layout.force_limits
     loss = group.grasp_loss
     ends = []
-    for start in group.starts:
-        data = mujoco.MjData(model)
-        data.qpos[:], data.qvel[:], data.ctrl[:] = start.qpos, start.qvel, start.ctrl
-        if model.na:
-            data.act[:] = start.act
-        data.mocap_pos[:], data.mocap_quat[:] = start.mocap_pos, start.mocap_quat
-        flags = model.opt.disableflags
-        model.opt.disableflags = flags | int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
-        try:  # dm_control's reset forward pass runs with actuation disabled
-            mujoco.mj_forward(model, data)
-        finally:
-            model.opt.disableflags = flags
-        data.ctrl[layout.actuator_ids] = np.clip(start.joint_forces, -limits, limits)
-        last = len(start.wrist_positions) - 1
+    for e, start in enumerate(group.starts):
+        data = _baseline_start(group, e)
         sample, steps = 0, 0
         while True:
             for _ in range(group.control_substeps):
-                sample = min(sample + 1, last)
-                data.mocap_pos[layout.mocap_id] = start.wrist_positions[sample]
-                data.mocap_quat[layout.mocap_id] = start.wrist_quaternions[sample]
                 if force_std > 0:
                     data.qfrc_applied[:] = rng.normal(0.0, force_std, model.nv)
-                mujoco.mj_step2(model, data)
-                mujoco.mj_step1(model, data)
+                sample = _baseline_substep(group, e, data, sample)
             steps += 1
             wrist_mat = data.xmat[layout.wrist_body_id].reshape(3, 3)
             offset = data.xpos[layout.object_body_id] - data.xpos[layout.wrist_body_id]
@@ -267,6 +286,142 @@ def cpu_baseline_ends(group: GraspGroup, *, force_std: float = 0.0, seed: int = 
                 break
         ends.append(steps)
     return np.array(ends)
+
+
+@dataclasses.dataclass(frozen=True)
+class StateErrors:
+    """The comparison of ``state_errors``: one forward pass in each engine at the same states.
+
+    Attributes:
+      steps: (S,) the physics steps of the baseline replay compared at.
+      contacts_equal: (S,) whether both found the same number of contacts for
+        every geom pair (Warp's constraint contacts; its collision-sensor ones aside).
+      dist_error: (S,) the largest difference of a pair's contact distances (m),
+        sorted, over the pairs with equal counts.
+      normal_error: (S,) the largest difference of a pair's deepest contact's
+        normal (the norm of the unit vectors' difference, about its angle in rad).
+      qacc_error: (S,) max |qacc| difference of Warp's forward pass from C's.
+      qacc_float32_error: (S,) the same for C MuJoCo itself at the state
+        rounded to float32: the part of the error that rounding alone makes.
+      qacc_scale: (S,) max |qacc| of C's forward pass.
+    """
+
+    steps: np.ndarray
+    contacts_equal: np.ndarray
+    dist_error: np.ndarray
+    normal_error: np.ndarray
+    qacc_error: np.ndarray
+    qacc_float32_error: np.ndarray
+    qacc_scale: np.ndarray
+
+
+_STATE = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qacc_warmstart")
+
+
+def _copy_state(model: mujoco.MjModel, data: mujoco.MjData, dtype: type) -> mujoco.MjData:
+    copy = mujoco.MjData(model)
+    copy.time = data.time
+    for name in _STATE:
+        getattr(copy, name)[:] = getattr(data, name).astype(dtype)
+    return copy
+
+
+def _by_pair(geoms: np.ndarray, dists: np.ndarray, normals: np.ndarray) -> dict:
+    pairs: dict[tuple[int, int], list[tuple[float, np.ndarray]]] = {}
+    for geom, dist, normal in zip(geoms, dists, normals):
+        key = (int(min(geom)), int(max(geom)))
+        pairs.setdefault(key, []).append((float(dist), np.asarray(normal, dtype=float)))
+    return pairs
+
+
+def state_errors(
+    group: GraspGroup, *, episode: int = 0, steps: int = 300, every: int = 3
+) -> StateErrors:
+    """Warp's and C MuJoCo's forward passes at the states of a C baseline replay.
+
+    Episode ``episode`` of ``group`` is replayed in C MuJoCo under the
+    baseline (as ``cpu_baseline_ends``) for ``steps`` physics steps; at every
+    ``every``-th, the state is put into a one-world MuJoCo Warp Data on the
+    CPU device and both engines run one forward pass from it (C on a copy).
+    Their contacts are matched by geom pair; their accelerations are compared
+    beside C MuJoCo's own at the state rounded to float32.
+    """
+    import mujoco_warp as mjw
+    import warp as wp
+
+    if not 0 <= episode < len(group):
+        raise ValueError(f"episode must be in [0, {len(group)}), got {episode!r}")
+    for name, value in (("steps", steps), ("every", every)):
+        if type(value) is not int or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    model = group.model
+    data = _baseline_start(group, episode)
+    wp.init()
+    with wp.ScopedDevice("cpu"):
+        warp_model = mjw.put_model(model)
+    # Warp also makes contacts for collision sensors (the slip detector's distance
+    # sensors); only its constraint ones are C MuJoCo's. Not exported by mujoco_warp 4.0.
+    from mujoco_warp._src.types import ContactType
+
+    constraint = int(ContactType.CONSTRAINT)
+    rows: list[tuple[float, ...]] = []
+    sample = 0
+    for step in range(1, steps + 1):
+        sample = _baseline_substep(group, episode, data, sample)
+        if step % every:
+            continue
+        reference = _copy_state(model, data, np.float64)
+        mujoco.mj_forward(model, reference)
+        rounded = _copy_state(model, data, np.float32)
+        mujoco.mj_forward(model, rounded)
+        with wp.ScopedDevice("cpu"):
+            warp_data = mjw.put_data(model, data, nworld=1, nconmax=512, njmax=4096)
+            mjw.forward(warp_model, warp_data)
+        n = int(warp_data.nacon.numpy()[0])
+        keep = (warp_data.contact.type.numpy()[:n] & constraint) != 0
+        warp_pairs = _by_pair(
+            warp_data.contact.geom.numpy()[:n][keep],
+            warp_data.contact.dist.numpy()[:n][keep],
+            warp_data.contact.frame.numpy()[:n][keep][:, 0],
+        )
+        c_pairs = _by_pair(
+            reference.contact.geom[: reference.ncon],
+            reference.contact.dist[: reference.ncon],
+            reference.contact.frame[: reference.ncon, :3],
+        )
+        equal = set(c_pairs) == set(warp_pairs) and all(
+            len(c_pairs[k]) == len(warp_pairs[k]) for k in c_pairs
+        )
+        dist = normal = 0.0
+        for key in set(c_pairs) & set(warp_pairs):
+            a, b = (
+                sorted(c_pairs[key], key=lambda x: x[0]),
+                sorted(warp_pairs[key], key=lambda x: x[0]),
+            )
+            if len(a) != len(b):
+                continue
+            dist = max(dist, max(abs(x[0] - y[0]) for x, y in zip(a, b)))
+            normal = max(normal, float(np.linalg.norm(a[0][1] - b[0][1])))
+        qacc = warp_data.qacc.numpy()[0]
+        rows.append((
+            step,
+            equal,
+            dist,
+            normal,
+            float(np.max(np.abs(qacc - reference.qacc))),
+            float(np.max(np.abs(rounded.qacc - reference.qacc))),
+            float(np.max(np.abs(reference.qacc))),
+        ))  # fmt: skip
+    table = np.array(rows, dtype=float).reshape(-1, 7)
+    return StateErrors(
+        steps=table[:, 0].astype(int),
+        contacts_equal=table[:, 1].astype(bool),
+        dist_error=table[:, 2],
+        normal_error=table[:, 3],
+        qacc_error=table[:, 4],
+        qacc_float32_error=table[:, 5],
+        qacc_scale=table[:, 6],
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -292,6 +447,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="comma-separated joint-force noise levels (N*m): how many baseline ends move in C "
         "MuJoCo itself under that noise, for reference",
     )
+    parser.add_argument(
+        "--states",
+        action="store_true",
+        help="compare one forward pass at the states of each object's first baseline replay "
+        "instead (state_errors)",
+    )
     args = parser.parse_args(argv)
     if args.reference_noise and args.std != 0:
         parser.error("--reference-noise compares baseline ends: it needs --std 0")
@@ -301,6 +462,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         firsts.setdefault(group.key[1], group)
     chosen = list(firsts.values()) + [g for g in groups if g not in firsts.values()]
     chosen = chosen[: args.groups] if args.groups > 0 else chosen
+    if args.states:
+        print(
+            "| group | states | contacts equal | dist error max (m) | normal error max | "
+            "qacc error median / max | float32 state's median / max | ratio of medians |"
+        )
+        print("|---|---|---|---|---|---|---|---|")
+        for group in firsts.values():
+            e = state_errors(group)
+            print(
+                f"| {group.key[0]} {group.key[1]} | {len(e.steps)} | {e.contacts_equal.mean():.0%} "
+                f"| {e.dist_error.max():.2g} | {e.normal_error.max():.2g} "
+                f"| {np.median(e.qacc_error):.3g} / {e.qacc_error.max():.3g} "
+                f"| {np.median(e.qacc_float32_error):.3g} / {e.qacc_float32_error.max():.3g} "
+                f"| {np.median(e.qacc_error) / np.median(e.qacc_float32_error):.2f} |"
+            )
+        return 0
     result = cpu_agreement(chosen, action_std=args.std, seed=args.seed, device=args.device)
     steps = np.abs(result.cpu_steps - result.batched_steps)
     print(f"| figure | {args.task}, {args.split}, {len(chosen)} groups, std {args.std} |")
