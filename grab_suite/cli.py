@@ -1133,8 +1133,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
+    from grab_suite import fileio
     from grab_suite.plans import (
         evaluate_plan,
+        plan_curve_table,
         plan_status,
         plot_plan_curves,
         read_plan,
@@ -1176,6 +1178,10 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         reflex = reflex_validation(plan, workers=args.workers)
         for path in plot_plan_curves(plan, out, reflex=reflex):
             print(path)
+        table = plan_curve_table(plan)
+        if table:
+            print(fileio.write_text(os.path.join(out, "curves.md"), table))
+            print(table, end="")
         print(f"slip reflex on the validation episodes: {reflex['val_score']:+.1f}")
         return 0
     print("| run | batches | checkpointed | env steps | hours | best validation score | at batch |")

@@ -66,6 +66,7 @@ __all__ = [
     "best_run",
     "evaluate_plan",
     "paired_comparison",
+    "plan_curve_table",
     "plan_status",
     "plot_plan_curves",
     "read_plan",
@@ -547,6 +548,35 @@ def plot_plan_curves(
         paths.append(os.fspath(fileio.write_figure(Path(out) / f"curves_{name}.png", fig)))
         plt.close(fig)
     return paths
+
+
+def plan_curve_table(plan: Plan) -> str:
+    """The validation curves as a markdown table: one row per scored batch, one column per run.
+
+    Only runs with a score appear; a blank cell is a batch that run has not
+    scored (not reached yet, or not on its schedule).
+    """
+    columns: dict[str, dict[int, float]] = {}
+    for name in plan.experiments:
+        for seed in plan.seeds:
+            scores = {
+                int(r["batch"]): r["val_score"]
+                for r in _rows(plan.run_dir(name, seed))
+                if not math.isnan(r.get("val_score", math.nan))
+            }
+            if scores:
+                columns[f"{name}/seed{seed}"] = scores
+    if not columns:
+        return ""
+    batches = sorted({b for scores in columns.values() for b in scores})
+    lines = [
+        "| batch | " + " | ".join(columns) + " |",
+        "|---" * (len(columns) + 1) + "|",
+    ]
+    for batch in batches:
+        cells = [f"{scores[batch]:+.1f}%" if batch in scores else "" for scores in columns.values()]
+        lines.append(f"| {batch} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 # -- evaluation ----------------------------------------------------------------

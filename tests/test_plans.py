@@ -198,7 +198,17 @@ def test_a_tiny_plan_trains_resumes_and_evaluates(tmp_path, capsys):
     assert plan_status(plan)[0].checkpointed == 2
     assert cli.main(["plan", "curves", str(path), "--out", str(tmp_path / "figures")]) == 0
     assert (tmp_path / "figures" / "curves_slip.png").stat().st_size > 0
-    assert "slip reflex on the validation episodes" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "slip reflex on the validation episodes" in printed
+    # The table of the curves: a row per scored batch (before training and after each),
+    # a column per run, the scores metrics.csv holds.
+    table = (tmp_path / "figures" / "curves.md").read_text()
+    assert table in printed
+    lines = table.splitlines()
+    assert lines[0] == "| batch | slip/seed0 | slip/seed1 | noslip/seed0 | noslip/seed1 |"
+    assert [line.split(" | ")[0] for line in lines[2:]] == ["| 0", "| 1", "| 2"]
+    score = read_metrics(plan.run_dir("noslip", 1) / "metrics.csv")[2]["val_score"]
+    assert lines[4].split(" | ")[-1] == f"{score:+.1f}% |"
     reflex = json.loads((plan.runs_dir / "reflex_validation.json").read_text())
     assert (
         reflex["episode_ids"]
