@@ -41,13 +41,13 @@ from dm_control.rl import control
 
 __all__ = ["DEFAULT_MODEL_CACHE_SIZE", "GraspEnvironment"]
 
-# Compiled models kept per environment. A kept Physics costs about 1.1 MB
-# (277 models kept: 230 MB more resident memory; docs/results.md, "Resets").
-# The embedded training split draws from 286 (subject, object) pairs and GRAB
-# has at most 10 subjects x 51 objects, so 320 keeps every embedded pair (about
-# 350 MB per environment at most) and most of GRAB's. A model that is not kept
-# is compiled again from its cached XML (about 36 KB a pair, kept for every pair
-# seen): 29 ms a reset against 12 ms with every model kept, on the thesis task.
+# Compiled models kept per environment. A kept Physics costs about 0.8-1.2 MB
+# (docs/results.md, "Resets"). The embedded training split draws from 286
+# (subject, object) pairs and GRAB has at most 10 subjects x 51 objects, so 320
+# keeps every embedded pair (a few hundred MB per environment at most) and most
+# of GRAB's. A model that is not kept is compiled again from its cached XML
+# (about 36 KB a pair, kept for every pair seen): 22.5 ms a reset against
+# 12.4 ms with every model kept on the thesis task (benchmarks/reset_cache.py).
 DEFAULT_MODEL_CACHE_SIZE = 320
 
 _log = logging.getLogger(__name__)
