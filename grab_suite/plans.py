@@ -816,7 +816,9 @@ def ship_best(
     ``evaluation`` is the ``plan_evaluation.json`` of ``evaluate_plan(split="test")``
     on the finished plan; its figures for the run become ``dest``'s
     ``shipped_evaluation.json`` (with each episode's durations, so that
-    ``grab-suite evaluate --pretrained --split test`` can be checked against it).
+    ``grab-suite evaluate --pretrained --split test`` can be checked against it)
+    and its `paired_comparison` with the slip reflex over the same episodes
+    (``against_reflex``).
 
     Raises:
       ValueError: a run is unfinished, or the evaluation is not of this plan's
@@ -850,7 +852,15 @@ def ship_best(
         raise ValueError(
             f"{path}: made when {name}'s {BEST_CHECKPOINT} was another batch's; evaluate again"
         )
+    if REFLEX not in data.get("episodes", {}):
+        raise ValueError(f"{path}: has no figures for the {REFLEX}")
     entry = plan.experiments[chosen.experiment]
+    # The shipped policy alone (not its experiment's seeds pooled) against the
+    # reflex over the same episodes: its paired interval is over episodes.
+    against_reflex = paired_comparison(
+        {i: [d] for i, d in data["episodes"][name].items()},
+        {i: [d] for i, d in data["episodes"][REFLEX].items()},
+    )
     shipped = {
         "split": "test",
         "controller": "policy",
@@ -861,6 +871,7 @@ def ship_best(
             f"score over its seeds, then its best seed (validation score "
             f"{chosen.best_score:+.1f}); the test split was not used for the choice"
         ),
+        "against_reflex": against_reflex,
         "command": "grab-suite evaluate --pretrained --split test --out DIR",
         "episode_durations_s": {
             "policy": data["episodes"][name],

@@ -261,6 +261,16 @@ def test_a_tiny_plan_trains_resumes_and_evaluates(tmp_path, capsys):
     tested = json.loads((out / "test" / "plan_evaluation.json").read_text())
     name = f"{chosen.experiment}/seed{chosen.seed}"
     assert shipped["mean_change_pct"] == tested["runs"][name]["mean_change_pct"]
+    # The shipped run alone against the reflex, over the same episodes.
+    against = shipped["against_reflex"]
+    policy, reflex = tested["episodes"][name], tested["episodes"][REFLEX]
+    assert against["n_seeds"] == [1, 1]
+    assert against["a_mean_s"] == pytest.approx(sum(policy.values()) / len(policy), rel=1e-12)
+    assert against["difference_s"] == pytest.approx(
+        sum(policy[i] - reflex[i] for i in policy) / len(policy), rel=1e-12, abs=1e-12
+    )
+    low, high = against["ci95_pct"]
+    assert low <= against["difference_pct"] <= high
     exported = torch.load(shipped_dir / "checkpoints/latest.pt", weights_only=True)
     best = torch.load(chosen.path / "checkpoints/best.pt", weights_only=True)
     for key, value in best["learner"]["networks"].items():
