@@ -14,14 +14,19 @@ control steps after a few batches.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 from grab_suite import suite
 
 
 def _resident_mb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * 4096 / 2**20
+    """This process's resident memory (Linux's /proc; NaN elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except OSError:
+        return float("nan")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -60,6 +65,7 @@ def main(argv: list[str] | None = None) -> None:
             f"| {size} | {len(env.cached_models)} | {memory:.0f} | {1e3 * best[size]:.1f} | "
             f"{best[size] / best[first]:.2f} |"
         )
+        env.close()
 
 
 if __name__ == "__main__":

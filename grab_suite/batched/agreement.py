@@ -327,10 +327,13 @@ def _copy_state(model: mujoco.MjModel, data: mujoco.MjData, dtype: type) -> mujo
 
 
 def _by_pair(geoms: np.ndarray, dists: np.ndarray, normals: np.ndarray) -> dict:
+    """Each geom pair's contacts as (distance, normal), nearest first."""
     pairs: dict[tuple[int, int], list[tuple[float, np.ndarray]]] = {}
     for geom, dist, normal in zip(geoms, dists, normals):
         key = (int(min(geom)), int(max(geom)))
         pairs.setdefault(key, []).append((float(dist), np.asarray(normal, dtype=float)))
+    for contacts in pairs.values():
+        contacts.sort(key=lambda contact: contact[0])
     return pairs
 
 
@@ -364,7 +367,7 @@ def state_errors(
     from mujoco_warp._src.types import ContactType
 
     constraint = int(ContactType.CONSTRAINT)
-    rows: list[tuple[float, ...]] = []
+    columns: dict[str, list] = {f.name: [] for f in dataclasses.fields(StateErrors)}
     sample = 0
     for step in range(1, steps + 1):
         sample = _baseline_substep(group, episode, data, sample)
@@ -394,34 +397,23 @@ def state_errors(
         )
         dist = normal = 0.0
         for key in set(c_pairs) & set(warp_pairs):
-            a, b = (
-                sorted(c_pairs[key], key=lambda x: x[0]),
-                sorted(warp_pairs[key], key=lambda x: x[0]),
-            )
+            a, b = c_pairs[key], warp_pairs[key]
             if len(a) != len(b):
                 continue
             dist = max(dist, max(abs(x[0] - y[0]) for x, y in zip(a, b)))
             normal = max(normal, float(np.linalg.norm(a[0][1] - b[0][1])))
         qacc = warp_data.qacc.numpy()[0]
-        rows.append((
-            step,
-            equal,
-            dist,
-            normal,
-            float(np.max(np.abs(qacc - reference.qacc))),
-            float(np.max(np.abs(rounded.qacc - reference.qacc))),
-            float(np.max(np.abs(reference.qacc))),
-        ))  # fmt: skip
-    table = np.array(rows, dtype=float).reshape(-1, 7)
-    return StateErrors(
-        steps=table[:, 0].astype(int),
-        contacts_equal=table[:, 1].astype(bool),
-        dist_error=table[:, 2],
-        normal_error=table[:, 3],
-        qacc_error=table[:, 4],
-        qacc_float32_error=table[:, 5],
-        qacc_scale=table[:, 6],
-    )
+        for name, value in (
+            ("steps", step),
+            ("contacts_equal", equal),
+            ("dist_error", dist),
+            ("normal_error", normal),
+            ("qacc_error", float(np.max(np.abs(qacc - reference.qacc)))),
+            ("qacc_float32_error", float(np.max(np.abs(rounded.qacc - reference.qacc)))),
+            ("qacc_scale", float(np.max(np.abs(reference.qacc)))),
+        ):
+            columns[name].append(value)
+    return StateErrors(**{name: np.array(values) for name, values in columns.items()})
 
 
 def main(argv: Sequence[str] | None = None) -> int:
