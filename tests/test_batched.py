@@ -10,7 +10,12 @@ import torch
 pytest.importorskip("mujoco_warp", reason="the batched backend needs the warp extra")
 
 from grab_suite.batched import BatchedGraspEnv, grasp_groups
-from grab_suite.batched.agreement import cpu_agreement, cpu_baseline_ends, state_errors
+from grab_suite.batched.agreement import (
+    contact_depths,
+    cpu_agreement,
+    cpu_baseline_ends,
+    state_errors,
+)
 from grab_suite.observables import presets
 
 TASK = "stabilize_constant_noslip"
@@ -111,6 +116,11 @@ def test_c_mujoco_moves_as_many_ends_under_a_tiny_joint_force_noise(groups, agre
     # Warp is about as close to C MuJoCo as C MuJoCo is to itself under that
     # noise (two episodes' slack: Warp's float32 results may differ between CPUs).
     assert agreement.termination_agreement >= min(shares) - 2 / 81
+    # Storing the state (the wrist target too) in float32 alone, while
+    # computing in float64, moves 3 of the 81 ends, against Warp's 5; on the
+    # train split it keeps 94.5% (docs/batched.md).
+    rounded = np.concatenate([cpu_baseline_ends(g, float32_state=True) for g in groups])
+    assert 0.95 <= np.mean(rounded == exact) < 1.0
     with pytest.raises(ValueError, match="force_std"):
         cpu_baseline_ends(groups[0], force_std=math.nan)
 
@@ -121,8 +131,10 @@ def test_one_forward_pass_parts_from_c_mujoco_as_float32_and_epa_do(groups):
     On a sphere grasp (analytic sphere-capsule contacts) the median
     acceleration error is within a few times what rounding the state to
     float32 makes in C MuJoCo alone. Capsule-cylinder contacts come from
-    GJK/EPA in both engines, which stops within ``ccd_tolerance`` (1e-6) of a
-    curved surface: their distances and normals differ by more, bounded here.
+    GJK/EPA in both engines and differ by more, bounded here: Warp's float32
+    GJK is off the cylinder's curved side by up to a few micrometres, and
+    MuJoCo 4.0.1 reports a capsule lying on the flat cap too shallow
+    (``tests/test_contacts.py``).
     """
     firsts = {}
     for group in groups:
@@ -139,6 +151,35 @@ def test_one_forward_pass_parts_from_c_mujoco_as_float32_and_epa_do(groups):
     assert cylinder.normal_error.max() < 0.05
     with pytest.raises(ValueError, match="episode"):
         state_errors(firsts["sphere"], episode=len(firsts["sphere"]))
+
+
+def test_contact_depths_against_the_exact_signed_distance(groups):
+    """Each engine's capsule contact depths against the exact ones.
+
+    Sphere-capsule and box-capsule contacts are analytic in C MuJoCo, so its
+    distances there equal the exact signed distance to float64 round-off: a
+    check of the exact one. On the pyramid mesh at these states C's GJK/EPA is
+    exact as well. Warp's are within float32 round-off of all three. On the
+    cylinder Warp's float32 GJK is off the curved side by up to a few
+    micrometres, and C MuJoCo 4.0.1 reports some capsules on the flat cap too
+    shallow (``tests/test_contacts.py``).
+    """
+    firsts = {}
+    for group in groups:
+        firsts.setdefault(group.key[1].split("_")[0], group)
+    for name, kind in (("sphere", "sphere"), ("cube", "box"), ("pyramid", "mesh")):
+        depths = contact_depths(firsts[name], steps=90)
+        assert len(depths.exact) >= 20 and set(depths.kinds) == {kind}
+        assert np.median(depths.exact) < 0  # held: the fingers press into the object
+        assert np.abs(depths.c_error).max() < 1e-9
+        assert np.abs(depths.warp_error).max() < 1e-7
+    cylinder = contact_depths(firsts["cylinder"], steps=90)
+    assert set(cylinder.kinds) == {"cylinder"}
+    assert np.median(np.abs(cylinder.c_error)) < 1e-9
+    assert np.abs(cylinder.c_error).max() < 1e-5
+    assert np.abs(cylinder.warp_error).max() < 1e-5
+    with pytest.raises(ValueError, match="every"):
+        contact_depths(firsts["sphere"], every=0)
 
 
 def test_slip_predictions_follow_the_cpu_suites_branch(slip_agreement):

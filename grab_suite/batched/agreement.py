@@ -13,7 +13,8 @@ the tests hold them to).
 ``cpu_baseline_ends`` measures how sensitive those ends are in C MuJoCo
 itself: it replays the baseline (the initial joint forces held) with and
 without a tiny Gaussian joint force at every physics step, the size of the
-round-off a float32 solver makes, and gives the step each episode ends on.
+round-off a float32 solver makes, and gives the step each episode ends on; or
+with the state rounded to float32 after every step, as a float32 engine stores it.
 
 ``state_errors`` looks at where the two part within one step: at states of a
 C MuJoCo baseline replay it runs one forward pass in each and compares their
@@ -25,15 +26,25 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any
 
 import mujoco
 import numpy as np
+from tqdm import tqdm
 
 from grab_suite.batched.groups import GraspGroup, observation_slices
 from grab_suite.observables import presets as obs_presets
 
-__all__ = ["Agreement", "StateErrors", "cpu_agreement", "cpu_baseline_ends", "state_errors"]
+__all__ = [
+    "Agreement",
+    "ContactDepths",
+    "StateErrors",
+    "contact_depths",
+    "cpu_agreement",
+    "cpu_baseline_ends",
+    "state_errors",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,7 +227,17 @@ def cpu_agreement(
     )
 
 
-def _baseline_start(group: GraspGroup, e: int) -> mujoco.MjData:
+# What a float32 engine stores of a world between physics steps.
+_FLOAT32_STATE = ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "mocap_pos", "mocap_quat")
+
+
+def _round_to_float32(data: mujoco.MjData) -> None:
+    for name in _FLOAT32_STATE:
+        values = getattr(data, name)
+        values[:] = values.astype(np.float32)
+
+
+def _baseline_start(group: GraspGroup, e: int, *, float32_state: bool = False) -> mujoco.MjData:
     """Episode ``e``'s reset state as the CPU task leaves it, its initial joint forces applied."""
     model, layout = group.model, group.layout
     start = group.starts[e]
@@ -225,6 +246,8 @@ def _baseline_start(group: GraspGroup, e: int) -> mujoco.MjData:
     if model.na:
         data.act[:] = start.act
     data.mocap_pos[:], data.mocap_quat[:] = start.mocap_pos, start.mocap_quat
+    if float32_state:
+        _round_to_float32(data)
     flags = model.opt.disableflags
     model.opt.disableflags = flags | int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
     try:  # dm_control's reset forward pass runs with actuation disabled
@@ -233,21 +256,29 @@ def _baseline_start(group: GraspGroup, e: int) -> mujoco.MjData:
         model.opt.disableflags = flags
     limits = layout.force_limits
     data.ctrl[layout.actuator_ids] = np.clip(start.joint_forces, -limits, limits)
+    if float32_state:
+        _round_to_float32(data)
     return data
 
 
-def _baseline_substep(group: GraspGroup, e: int, data: mujoco.MjData, sample: int) -> int:
+def _baseline_substep(
+    group: GraspGroup, e: int, data: mujoco.MjData, sample: int, *, float32_state: bool = False
+) -> int:
     """One physics step of the baseline replay (wrist at its next sample); the new sample."""
     start, layout = group.starts[e], group.layout
     sample = min(sample + 1, len(start.wrist_positions) - 1)
     data.mocap_pos[layout.mocap_id] = start.wrist_positions[sample]
     data.mocap_quat[layout.mocap_id] = start.wrist_quaternions[sample]
     mujoco.mj_step2(group.model, data)
+    if float32_state:  # the next position stage starts from the stored state
+        _round_to_float32(data)
     mujoco.mj_step1(group.model, data)
     return sample
 
 
-def cpu_baseline_ends(group: GraspGroup, *, force_std: float = 0.0, seed: int = 0) -> np.ndarray:
+def cpu_baseline_ends(
+    group: GraspGroup, *, force_std: float = 0.0, seed: int = 0, float32_state: bool = False
+) -> np.ndarray:
     """(E,) the control step each of the group's episodes ends on in C MuJoCo, under the baseline.
 
     The episodes are replayed on the group's compiled model from their reset
@@ -257,8 +288,11 @@ def cpu_baseline_ends(group: GraspGroup, *, force_std: float = 0.0, seed: int = 
     of zero give. With ``force_std`` > 0 every physics step adds a Gaussian
     generalised force of that standard deviation (N*m on the hinges, N
     and N*m on the free joints) to every degree of freedom
-    (``qfrc_applied``), seeded by ``seed``. Without it the ends are the CPU
-    suite's (tested).
+    (``qfrc_applied``), seeded by ``seed``. With ``float32_state`` the state
+    (positions, velocities, controls, the solver's warm start and the wrist
+    target) is rounded to float32 at the reset and after every physics step,
+    as an engine that stores it in float32 keeps it, while every step still
+    computes in float64. Without either the ends are the CPU suite's (tested).
     """
     if force_std < 0 or not math.isfinite(force_std):
         raise ValueError(f"force_std must be finite and >= 0, got {force_std!r}")
@@ -267,13 +301,13 @@ def cpu_baseline_ends(group: GraspGroup, *, force_std: float = 0.0, seed: int = 
     loss = group.grasp_loss
     ends = []
     for e, start in enumerate(group.starts):
-        data = _baseline_start(group, e)
+        data = _baseline_start(group, e, float32_state=float32_state)
         sample, steps = 0, 0
         while True:
             for _ in range(group.control_substeps):
                 if force_std > 0:
                     data.qfrc_applied[:] = rng.normal(0.0, force_std, model.nv)
-                sample = _baseline_substep(group, e, data, sample)
+                sample = _baseline_substep(group, e, data, sample, float32_state=float32_state)
             steps += 1
             wrist_mat = data.xmat[layout.wrist_body_id].reshape(3, 3)
             offset = data.xpos[layout.object_body_id] - data.xpos[layout.wrist_body_id]
@@ -337,18 +371,21 @@ def _by_pair(geoms: np.ndarray, dists: np.ndarray, normals: np.ndarray) -> dict:
     return pairs
 
 
-def state_errors(
-    group: GraspGroup, *, episode: int = 0, steps: int = 300, every: int = 3
-) -> StateErrors:
-    """Warp's and C MuJoCo's forward passes at the states of a C baseline replay.
+@dataclasses.dataclass(frozen=True)
+class _ComparedState:
+    """One state of a C baseline replay after a forward pass in each engine."""
 
-    Episode ``episode`` of ``group`` is replayed in C MuJoCo under the
-    baseline (as ``cpu_baseline_ends``) for ``steps`` physics steps; at every
-    ``every``-th, the state is put into a one-world MuJoCo Warp Data on the
-    CPU device and both engines run one forward pass from it (C on a copy).
-    Their contacts are matched by geom pair; their accelerations are compared
-    beside C MuJoCo's own at the state rounded to float32.
-    """
+    step: int
+    data: mujoco.MjData  # the replay's own (not to be changed)
+    reference: mujoco.MjData  # C MuJoCo's forward pass, on a copy
+    warp: Any  # the one-world mujoco_warp Data after its forward pass
+    warp_geoms: np.ndarray  # Warp's constraint contacts (collision-sensor ones left out)
+    warp_dists: np.ndarray
+    warp_normals: np.ndarray
+
+
+def _compared_states(group: GraspGroup, episode: int, steps: int, every: int) -> Iterator:
+    """Every ``every``-th of ``steps`` states of a C baseline replay, after both forward passes."""
     import mujoco_warp as mjw
     import warp as wp
 
@@ -367,7 +404,6 @@ def state_errors(
     from mujoco_warp._src.types import ContactType
 
     constraint = int(ContactType.CONSTRAINT)
-    columns: dict[str, list] = {f.name: [] for f in dataclasses.fields(StateErrors)}
     sample = 0
     for step in range(1, steps + 1):
         sample = _baseline_substep(group, episode, data, sample)
@@ -375,18 +411,41 @@ def state_errors(
             continue
         reference = _copy_state(model, data, np.float64)
         mujoco.mj_forward(model, reference)
-        rounded = _copy_state(model, data, np.float32)
-        mujoco.mj_forward(model, rounded)
         with wp.ScopedDevice("cpu"):
             warp_data = mjw.put_data(model, data, nworld=1, nconmax=512, njmax=4096)
             mjw.forward(warp_model, warp_data)
         n = int(warp_data.nacon.numpy()[0])
         keep = (warp_data.contact.type.numpy()[:n] & constraint) != 0
-        warp_pairs = _by_pair(
-            warp_data.contact.geom.numpy()[:n][keep],
-            warp_data.contact.dist.numpy()[:n][keep],
-            warp_data.contact.frame.numpy()[:n][keep][:, 0],
+        yield _ComparedState(
+            step=step,
+            data=data,
+            reference=reference,
+            warp=warp_data,
+            warp_geoms=warp_data.contact.geom.numpy()[:n][keep],
+            warp_dists=warp_data.contact.dist.numpy()[:n][keep],
+            warp_normals=warp_data.contact.frame.numpy()[:n][keep][:, 0],
         )
+
+
+def state_errors(
+    group: GraspGroup, *, episode: int = 0, steps: int = 300, every: int = 3
+) -> StateErrors:
+    """Warp's and C MuJoCo's forward passes at the states of a C baseline replay.
+
+    Episode ``episode`` of ``group`` is replayed in C MuJoCo under the
+    baseline (as ``cpu_baseline_ends``) for ``steps`` physics steps; at every
+    ``every``-th, the state is put into a one-world MuJoCo Warp Data on the
+    CPU device and both engines run one forward pass from it (C on a copy).
+    Their contacts are matched by geom pair; their accelerations are compared
+    beside C MuJoCo's own at the state rounded to float32.
+    """
+    model = group.model
+    columns: dict[str, list] = {f.name: [] for f in dataclasses.fields(StateErrors)}
+    for state in _compared_states(group, episode, steps, every):
+        reference = state.reference
+        rounded = _copy_state(model, state.data, np.float32)
+        mujoco.mj_forward(model, rounded)
+        warp_pairs = _by_pair(state.warp_geoms, state.warp_dists, state.warp_normals)
         c_pairs = _by_pair(
             reference.contact.geom[: reference.ncon],
             reference.contact.dist[: reference.ncon],
@@ -402,9 +461,9 @@ def state_errors(
                 continue
             dist = max(dist, max(abs(x[0] - y[0]) for x, y in zip(a, b)))
             normal = max(normal, float(np.linalg.norm(a[0][1] - b[0][1])))
-        qacc = warp_data.qacc.numpy()[0]
+        qacc = state.warp.qacc.numpy()[0]
         for name, value in (
-            ("steps", step),
+            ("steps", state.step),
             ("contacts_equal", equal),
             ("dist_error", dist),
             ("normal_error", normal),
@@ -414,6 +473,164 @@ def state_errors(
         ):
             columns[name].append(value)
     return StateErrors(**{name: np.array(values) for name, values in columns.items()})
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactDepths:
+    """The comparison of ``contact_depths``: each engine's contact distances against the exact ones.
+
+    One row per capsule-object geom pair in contact in both engines at a
+    compared state.
+
+    Attributes:
+      steps: (K,) the physics step of the baseline replay.
+      capsules, objects: (K,) the pair's geom ids.
+      kinds: (K,) the object geom's type name (``sphere``, ``box``, ``cylinder``, ``mesh``).
+      exact: (K,) the pair's exact signed distance (m; negative in penetration).
+      c_error, warp_error: (K,) the pair's deepest contact distance in C MuJoCo
+        and in MuJoCo Warp, less ``exact`` (positive: reported too shallow).
+    """
+
+    steps: np.ndarray
+    capsules: np.ndarray
+    objects: np.ndarray
+    kinds: tuple[str, ...]
+    exact: np.ndarray
+    c_error: np.ndarray
+    warp_error: np.ndarray
+
+
+def _signed_distance(model: mujoco.MjModel, data: mujoco.MjData, geom: int, hulls: dict):
+    """The geom's exact signed distance function (m) over (N, 3) world points, or None."""
+    kind = mujoco.mjtGeom(int(model.geom_type[geom]))
+    position = data.geom_xpos[geom]
+    rotation = data.geom_xmat[geom].reshape(3, 3)
+    size = model.geom_size[geom]
+
+    def local(points: np.ndarray) -> np.ndarray:
+        return (points - position) @ rotation
+
+    if kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+        return lambda points: np.linalg.norm(local(points), axis=1) - size[0]
+    if kind == mujoco.mjtGeom.mjGEOM_BOX:
+
+        def box(points: np.ndarray) -> np.ndarray:
+            q = np.abs(local(points)) - size
+            outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+            return outside + np.minimum(q.max(axis=1), 0.0)
+
+        return box
+    if kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+
+        def cylinder(points: np.ndarray) -> np.ndarray:
+            p = local(points)
+            q = np.stack([np.hypot(p[:, 0], p[:, 1]) - size[0], np.abs(p[:, 2]) - size[1]], 1)
+            outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+            return outside + np.minimum(q.max(axis=1), 0.0)
+
+        return cylinder
+    if kind == mujoco.mjtGeom.mjGEOM_MESH:
+        import trimesh
+
+        mesh = int(model.geom_dataid[geom])
+        if mesh not in hulls:  # MuJoCo collides a mesh as its vertices' convex hull
+            start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+            hull = trimesh.convex.convex_hull(model.mesh_vert[start : start + count])
+            hulls[mesh] = (hull, np.asarray(hull.face_normals), np.asarray(hull.triangles[:, 0]))
+        hull, normals, anchors = hulls[mesh]
+        triangles = np.asarray(hull.triangles)
+
+        def polytope(points: np.ndarray) -> np.ndarray:
+            p = local(points)
+            planes = np.einsum("fk,nfk->nf", normals, p[:, None, :] - anchors[None])
+            inside = planes.max(axis=1)
+            # outside: the distance to the nearest of the hull's triangles
+            count = len(triangles)
+            nearest = trimesh.triangles.closest_point(
+                np.tile(triangles, (len(p), 1, 1)), np.repeat(p, count, axis=0)
+            )
+            gaps = np.linalg.norm(nearest - np.repeat(p, count, axis=0), axis=1)
+            return np.where(inside > 0.0, gaps.reshape(len(p), count).min(axis=1), inside)
+
+        return polytope
+    return None  # no exact distance here for other types (ellipsoids, height fields)
+
+
+def _capsule_distance(model: mujoco.MjModel, data: mujoco.MjData, capsule: int, sdf) -> float:
+    """min over the capsule's axis of the object's signed distance, less its radius.
+
+    The signed distance of a convex object is convex along a line, so a grid
+    brackets the minimum and SciPy's bounded Brent method finishes it.
+    """
+    from scipy.optimize import minimize_scalar
+
+    radius, half_length = model.geom_size[capsule][:2]
+    centre = data.geom_xpos[capsule]
+    axis = data.geom_xmat[capsule].reshape(3, 3)[:, 2]
+    grid = np.linspace(-half_length, half_length, 65)
+    values = sdf(centre + grid[:, None] * axis)
+    k = int(np.argmin(values))
+    low, high = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+    result = minimize_scalar(
+        lambda t: float(sdf((centre + t * axis)[None])[0]),
+        bounds=(low, high),
+        method="bounded",
+        options={"xatol": 1e-12},
+    )
+    return float(min(result.fun, values[k])) - radius
+
+
+def contact_depths(
+    group: GraspGroup, *, episode: int = 0, steps: int = 300, every: int = 3
+) -> ContactDepths:
+    """Both engines' capsule-object contact distances against the exact ones.
+
+    At the states ``state_errors`` compares (a C MuJoCo baseline replay of
+    episode ``episode``, every ``every``-th of ``steps`` physics steps), each
+    capsule-object pair in contact in both engines gets its exact signed
+    distance: the minimum over the capsule's axis segment of the object's
+    exact signed distance function (analytic for spheres, boxes and cylinders;
+    the convex hull, by trimesh, for meshes), less the capsule's radius. The
+    pair's deepest contact in each engine is compared with it.
+    """
+    model = group.model
+    capsule_type = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
+    columns: dict[str, list] = {f.name: [] for f in dataclasses.fields(ContactDepths)}
+    hulls: dict = {}
+    for state in _compared_states(group, episode, steps, every):
+        reference = state.reference
+        deepest: list[dict] = [{}, {}]
+        for table, geoms, dists in (
+            (deepest[0], reference.contact.geom[: reference.ncon], reference.contact.dist),
+            (deepest[1], state.warp_geoms, state.warp_dists),
+        ):
+            for pair, dist in zip(geoms, dists):
+                types = model.geom_type[pair]
+                if (types == capsule_type).sum() != 1:  # one capsule and one object
+                    continue
+                capsule, obj = (
+                    (pair[0], pair[1]) if types[0] == capsule_type else (pair[1], pair[0])
+                )
+                key = (int(capsule), int(obj))
+                table[key] = min(table.get(key, math.inf), float(dist))
+        for capsule, obj in sorted(set(deepest[0]) & set(deepest[1])):
+            sdf = _signed_distance(model, reference, obj, hulls)
+            if sdf is None:
+                continue
+            exact = _capsule_distance(model, reference, capsule, sdf)
+            kind = mujoco.mjtGeom(int(model.geom_type[obj])).name.removeprefix("mjGEOM_").lower()
+            for name, value in (
+                ("steps", state.step),
+                ("capsules", capsule),
+                ("objects", obj),
+                ("kinds", kind),
+                ("exact", exact),
+                ("c_error", deepest[0][capsule, obj] - exact),
+                ("warp_error", deepest[1][capsule, obj] - exact),
+            ):
+                columns[name].append(value)
+    arrays = {k: np.array(v) for k, v in columns.items() if k != "kinds"}
+    return ContactDepths(kinds=tuple(columns["kinds"]), **arrays)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -440,20 +657,53 @@ def main(argv: Sequence[str] | None = None) -> int:
         "MuJoCo itself under that noise, for reference",
     )
     parser.add_argument(
+        "--reference-float32",
+        action="store_true",
+        help="also: how many baseline ends move in C MuJoCo when its state is rounded to "
+        "float32 after every physics step, for reference",
+    )
+    parser.add_argument(
+        "--depths",
+        action="store_true",
+        help="compare both engines' capsule contact distances with the exact ones at the "
+        "states of each chosen group's first baseline replay instead (contact_depths)",
+    )
+    parser.add_argument(
         "--states",
         action="store_true",
         help="compare one forward pass at the states of each object's first baseline replay "
         "instead (state_errors)",
     )
     args = parser.parse_args(argv)
-    if args.reference_noise and args.std != 0:
-        parser.error("--reference-noise compares baseline ends: it needs --std 0")
+    if (args.reference_noise or args.reference_float32) and args.std != 0:
+        parser.error(
+            "--reference-noise and --reference-float32 compare baseline ends: they need --std 0"
+        )
     groups = grasp_groups("all", args.task, split=args.split, action_mode="residual")
     firsts = {}
     for group in groups:
         firsts.setdefault(group.key[1], group)
     chosen = list(firsts.values()) + [g for g in groups if g not in firsts.values()]
     chosen = chosen[: args.groups] if args.groups > 0 else chosen
+    if args.depths:
+        rows: dict[str, list[ContactDepths]] = {}
+        for group in tqdm(chosen, desc="groups"):
+            rows.setdefault(group.key[1], []).append(contact_depths(group))
+        print(
+            "| object | groups | contacts | C MuJoCo error median / max (m) | more than 1e-7 m "
+            "off | Warp error median / max (m) | more than 1e-7 m off |"
+        )
+        print("|---|---|---|---|---|---|---|")
+        for name in sorted(rows):
+            c = np.abs(np.concatenate([d.c_error for d in rows[name]]))
+            w = np.abs(np.concatenate([d.warp_error for d in rows[name]]))
+            if not len(c):
+                continue
+            print(
+                f"| {name} | {len(rows[name])} | {len(c)} | {np.median(c):.2g} / {c.max():.2g} "
+                f"| {(c > 1e-7).sum()} | {np.median(w):.2g} / {w.max():.2g} | {(w > 1e-7).sum()} |"
+            )
+        return 0
     if args.states:
         print(
             "| group | states | contacts equal | dist error max (m) | normal error max | "
@@ -487,6 +737,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         equal = np.mean(ends == result.cpu_steps)
         print(f"| C MuJoCo under joint-force noise {level} N*m: ends equal | {equal:.6g} |")
+    if args.reference_float32:
+        ends = np.concatenate([cpu_baseline_ends(g, float32_state=True) for g in chosen])
+        moved = np.abs(ends - result.cpu_steps)
+        print(f"| C MuJoCo with a float32 state: ends equal | {np.mean(moved == 0):.6g} |")
+        print(
+            f"| C MuJoCo with a float32 state: ends within one step | {np.mean(moved <= 1):.6g} |"
+        )
     return 0
 
 
