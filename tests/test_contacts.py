@@ -73,9 +73,10 @@ def test_contacts_outside_the_solve_carry_no_force():
 _DEPTH = 5e-5
 _RADIUS, _HALF_LENGTH, _HALF_SIZE = 0.0113, 0.024, 0.06
 _FACES = ("box", "mesh", "cylinder")
-# MuJoCo 4.0.1's native CCD reports such a capsule-mesh or capsule-cylinder contact too
-# shallow, by 2 r (1 - cos tilt) while that is less than the depth; its capsule-box
-# collision is analytic, and MuJoCo 4.2.0 gets all three right (docs/batched.md).
+# MuJoCo 4.0.1's multi-contact convex collision (multiccd, on by default and in the suite)
+# reports such a capsule-mesh or capsule-cylinder contact too shallow, by 2 r (1 - cos tilt)
+# at small tilts; without multiccd it is exact, its capsule-box collision is analytic, and
+# MuJoCo 4.2.0 gets all three right (docs/batched.md).
 _SHALLOW_CCD = Version(mujoco.__version__) < Version("4.2")
 
 
@@ -122,7 +123,7 @@ def _deepest(dists: np.ndarray) -> float:
 def test_a_capsule_tilted_on_a_flat_face_gets_its_analytic_depth(face, tilt, request):
     if _SHALLOW_CCD and face != "box":
         request.applymarker(
-            pytest.mark.xfail(strict=True, reason="MuJoCo < 4.2's native CCD: too shallow")
+            pytest.mark.xfail(strict=True, reason="MuJoCo < 4.2's multiccd: too shallow")
         )
     model = _capsule_on_face(face, tilt)
     data = mujoco.MjData(model)
