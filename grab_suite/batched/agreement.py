@@ -19,7 +19,8 @@ with the state rounded to float32 after every step, as a float32 engine stores i
 ``state_errors`` looks at where the two part within one step: at states of a
 C MuJoCo baseline replay it runs one forward pass in each and compares their
 contacts and accelerations, beside the error that rounding the same state to
-float32 makes in C MuJoCo alone.
+float32 makes in C MuJoCo alone. ``contact_depths`` compares both engines'
+capsule contact distances at those states with the exact signed distance.
 """
 
 from __future__ import annotations
