@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 import mujoco
@@ -385,7 +385,9 @@ class _ComparedState:
     warp_normals: np.ndarray
 
 
-def _compared_states(group: GraspGroup, episode: int, steps: int, every: int) -> Iterator:
+def _compared_states(
+    group: GraspGroup, episode: int, steps: int, every: int
+) -> Iterator[_ComparedState]:
     """Every ``every``-th of ``steps`` states of a C baseline replay, after both forward passes."""
     import mujoco_warp as mjw
     import warp as wp
@@ -501,7 +503,9 @@ class ContactDepths:
     warp_error: np.ndarray
 
 
-def _signed_distance(model: mujoco.MjModel, data: mujoco.MjData, geom: int, hulls: dict):
+def _signed_distance(
+    model: mujoco.MjModel, data: mujoco.MjData, geom: int, hulls: dict
+) -> Callable[[np.ndarray], np.ndarray] | None:
     """The geom's exact signed distance function (m) over (N, 3) world points, or None."""
     kind = mujoco.mjtGeom(int(model.geom_type[geom]))
     position = data.geom_xpos[geom]
@@ -557,7 +561,12 @@ def _signed_distance(model: mujoco.MjModel, data: mujoco.MjData, geom: int, hull
     return None  # no exact distance here for other types (ellipsoids, height fields)
 
 
-def _capsule_distance(model: mujoco.MjModel, data: mujoco.MjData, capsule: int, sdf) -> float:
+def _capsule_distance(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    capsule: int,
+    sdf: Callable[[np.ndarray], np.ndarray],
+) -> float:
     """min over the capsule's axis of the object's signed distance, less its radius.
 
     The signed distance of a convex object is convex along a line, so a grid
