@@ -503,6 +503,15 @@ class ContactDepths:
     warp_error: np.ndarray
 
 
+def _from_slab_gaps(q: np.ndarray) -> np.ndarray:
+    """(N,) signed distance of points from a convex set given by their (N, k) slab gaps.
+
+    Each column is how far a point lies outside one pair of parallel bounds
+    (a box's axes; a cylinder's radius and height); negative inside.
+    """
+    return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+
+
 def _signed_distance(
     model: mujoco.MjModel, data: mujoco.MjData, geom: int, hulls: dict
 ) -> Callable[[np.ndarray], np.ndarray] | None:
@@ -518,20 +527,13 @@ def _signed_distance(
     if kind == mujoco.mjtGeom.mjGEOM_SPHERE:
         return lambda points: np.linalg.norm(local(points), axis=1) - size[0]
     if kind == mujoco.mjtGeom.mjGEOM_BOX:
-
-        def box(points: np.ndarray) -> np.ndarray:
-            q = np.abs(local(points)) - size
-            outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
-            return outside + np.minimum(q.max(axis=1), 0.0)
-
-        return box
+        return lambda points: _from_slab_gaps(np.abs(local(points)) - size)
     if kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
 
         def cylinder(points: np.ndarray) -> np.ndarray:
             p = local(points)
-            q = np.stack([np.hypot(p[:, 0], p[:, 1]) - size[0], np.abs(p[:, 2]) - size[1]], 1)
-            outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
-            return outside + np.minimum(q.max(axis=1), 0.0)
+            radial = np.hypot(p[:, 0], p[:, 1]) - size[0]
+            return _from_slab_gaps(np.stack([radial, np.abs(p[:, 2]) - size[1]], 1))
 
         return cylinder
     if kind == mujoco.mjtGeom.mjGEOM_MESH:
@@ -541,9 +543,9 @@ def _signed_distance(
         if mesh not in hulls:  # MuJoCo collides a mesh as its vertices' convex hull
             start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
             hull = trimesh.convex.convex_hull(model.mesh_vert[start : start + count])
-            hulls[mesh] = (hull, np.asarray(hull.face_normals), np.asarray(hull.triangles[:, 0]))
-        hull, normals, anchors = hulls[mesh]
-        triangles = np.asarray(hull.triangles)
+            hulls[mesh] = (np.asarray(hull.face_normals), np.asarray(hull.triangles))
+        normals, triangles = hulls[mesh]
+        anchors = triangles[:, 0]
 
         def polytope(points: np.ndarray) -> np.ndarray:
             p = local(points)
